@@ -358,60 +358,62 @@ class PolynomialModel(DistortionModel):
 
     def delta(self, x, level=2):
         """``delta(x)`` (N,2), ``d delta/dx`` (N,2,2), basis ``d delta/dcoeffs`` (N,2,P).
-        ``level`` as in :meth:`DistortionModel._g` (the Jacobians are still returned, unused)."""
+        ``level`` as in :meth:`DistortionModel._g` (Jacobians not asked for are None)."""
         c = self.config
         X, Y = x[:, 0], x[:, 1]
-        r2 = X * X + Y * Y
+        XX, YY, XY = X * X, Y * Y, X * Y
+        r2 = XX + YY
         n = len(x)
-        P = len(self.param_names)
-        B = np.zeros((n, 2, P)) if level >= 2 else np.zeros((1, 2, P))
-        D = np.zeros((n, 2))
-        J = np.zeros((n, 2, 2))
         k = self.coeffs
-        j = 0
-        if c["radial"]:
-            R = np.zeros(n)
-            dR = np.zeros(n)
-            rp = np.ones(n)  # r2^(i-1)
-            for i in range(1, c["radial"] + 1):
-                if level >= 2:
-                    B[:, 0, j] = X * rp * r2
-                    B[:, 1, j] = Y * rp * r2
-                dR += i * k[j] * rp
-                R += k[j] * rp * r2
-                rp = rp * r2
-                j += 1
-            D[:, 0] += X * R
-            D[:, 1] += Y * R
-            J[:, 0, 0] += R + 2 * X * X * dR
-            J[:, 0, 1] += 2 * X * Y * dR
-            J[:, 1, 0] += 2 * X * Y * dR
-            J[:, 1, 1] += R + 2 * Y * Y * dR
-        if c["tangential"]:
-            p1, p2 = k[j], k[j + 1]
+        nr, tang, prism = c["radial"], c["tangential"], c["prism"]
+        B = np.zeros((2, len(k), n)) if level >= 2 else None  # basis, component-major
+        Du, Dv = np.zeros(n), np.zeros(n)
+        R, dR = np.zeros(n), np.zeros(n)  # sum k_i r^2i and its derivative wrt r^2
+        rp = np.ones(n)  # r^2(i-1)
+        for i in range(nr):
+            dR += (i + 1) * k[i] * rp
+            rp = rp * r2
+            R += k[i] * rp
             if level >= 2:
-                B[:, 0, j], B[:, 1, j] = 3 * X * X + Y * Y, 2 * X * Y
-                B[:, 0, j + 1], B[:, 1, j + 1] = 2 * X * Y, X * X + 3 * Y * Y
-            D[:, 0] += p1 * (3 * X * X + Y * Y) + 2 * p2 * X * Y
-            D[:, 1] += 2 * p1 * X * Y + p2 * (X * X + 3 * Y * Y)
-            J[:, 0, 0] += 6 * p1 * X + 2 * p2 * Y
-            J[:, 0, 1] += 2 * p1 * Y + 2 * p2 * X
-            J[:, 1, 0] += 2 * p1 * Y + 2 * p2 * X
-            J[:, 1, 1] += 2 * p1 * X + 6 * p2 * Y
-            j += 2
-        if c["prism"]:
-            s1, s2 = k[j], k[j + 1]
+                B[0, i], B[1, i] = X * rp, Y * rp
+        if nr:
+            Du += X * R
+            Dv += Y * R
+        if tang:
+            p1, p2 = k[nr], k[nr + 1]
+            a, b, d = 3 * XX + YY, 2 * XY, XX + 3 * YY
+            Du += p1 * a + p2 * b
+            Dv += p1 * b + p2 * d
             if level >= 2:
-                B[:, 0, j] = r2
-                B[:, 1, j + 1] = r2
-            D[:, 0] += s1 * r2
-            D[:, 1] += s2 * r2
-            J[:, 0, 0] += 2 * s1 * X
-            J[:, 0, 1] += 2 * s1 * Y
-            J[:, 1, 0] += 2 * s2 * X
-            J[:, 1, 1] += 2 * s2 * Y
-            j += 2
-        return D, J, B
+                B[0, nr], B[1, nr], B[0, nr + 1], B[1, nr + 1] = a, b, b, d
+        if prism:
+            s1, s2 = k[-2], k[-1]
+            Du += s1 * r2
+            Dv += s2 * r2
+            if level >= 2:
+                B[0, -2], B[1, -1] = r2, r2
+        D = np.column_stack([Du, Dv])
+        if level < 1:
+            return D, None, None
+        J = np.zeros((n, 2, 2))
+        dR2 = 2 * dR
+        J00 = R + XX * dR2
+        J01 = XY * dR2
+        J10 = J01.copy()
+        J11 = R + YY * dR2
+        if tang:
+            off = 2 * (p1 * Y + p2 * X)
+            J00 += 6 * p1 * X + 2 * p2 * Y
+            J01 += off
+            J10 += off
+            J11 += 2 * p1 * X + 6 * p2 * Y
+        if prism:
+            J00 += 2 * s1 * X
+            J01 += 2 * s1 * Y
+            J10 += 2 * s2 * X
+            J11 += 2 * s2 * Y
+        J[:, 0, 0], J[:, 0, 1], J[:, 1, 0], J[:, 1, 1] = J00, J01, J10, J11
+        return D, J, (np.ascontiguousarray(B.transpose(2, 0, 1)) if level >= 2 else None)
 
     def rescaled(self, new_scale: float) -> "PolynomialModel":
         """The same pixel map with coefficients expressed on another (isotropic) normalisation scale.

@@ -242,7 +242,9 @@ class _FirstOrderTransfer:
         self.ok = bool(np.all(np.isfinite(self.W)) and np.all(np.isfinite(u)))
 
     def residual(self, q_p):
-        self.r = matmul2(self.W, (q_p - self.u)[:, :, None])[:, :, 0]
+        W, d = self.W, q_p - self.u
+        self.r = np.column_stack([W[:, 0, 0] * d[:, 0] + W[:, 0, 1] * d[:, 1],
+                                  W[:, 1, 0] * d[:, 0] + W[:, 1, 1] * d[:, 1]])
         return self.r
 
     def dres_dqp(self):

@@ -261,6 +261,12 @@ def levenberg_marquardt(residual, x0, *, loss="linear", f_scale=1.0, loss_group=
             if small_step:
                 status, message = "xtol", "relative step below xtol"
                 break
+        elif predicted <= ftol * cost and cost_new - cost <= ftol * cost:
+            # rejected, but the model predicts (and the trial confirms) no relative decrease above
+            # ftol: converged to the rounding level (MINPACK's ftol test); retrying with more
+            # damping would only spend evaluations on round-off
+            status, message = "ftol", "predicted and actual relative cost decrease below ftol"
+            break
         else:
             lam *= nu
             nu *= 2

@@ -54,7 +54,7 @@ def _check_views(obs: Observations, need_views=3, need_points=6):
         raise InsufficientDataError(f"view(s) {', '.join(bad)} have fewer than {need_points} corners; drop them")
 
 
-def initial_model(q_views, p2, template: DistortionModel, *, rounds=3):
+def initial_model(q_views, p2, template: DistortionModel, *, rounds=2):
     """Closed-form start: alternate per-view homographies (linear DLT) fitted to the current
     undistorted corners and eq. 15 on the pairs (observed, H_j p), centre at the image centre."""
     m = template
@@ -69,7 +69,7 @@ def initial_model(q_views, p2, template: DistortionModel, *, rounds=3):
 
 
 def _finish(obs, model, method, options, diagnostics, t0, *, homographies=None, refine=None, loss="linear",
-            f_scale=1.0, fix_centre=False, centre_prior=None, noise_estimate=None):
+            f_scale=1.0, fix_centre=False, centre_prior=None, centre_sigma=None):
     """Zhang on the undistorted corners (from the fitted homographies when given, else OpenCV's
     calibrateCamera with zero distortion), optional full refinement, then the Calibration."""
     p3 = obs.board.object_points()
@@ -86,19 +86,25 @@ def _finish(obs, model, method, options, diagnostics, t0, *, homographies=None, 
     if refine == "full":
         from .refine import refine_full
         q_views = [v.corners for v in obs.views]
-        opts = dict(image_size=obs.image_size, loss=loss, f_scale=f_scale, fix_centre=fix_centre)
-        rf = refine_full(q_views, p3, model, K, rvecs, tvecs, centre_prior=centre_prior, **opts)
-        if centre_prior is not None and noise_estimate:
-            # the prior is weighted by the noise; if the refined fit shows much less noise than the
-            # estimate it was weighted with (noise-free data), refit with the smaller weight
-            n_obs = 2 * sum(v.count for v in obs.views)
-            sigma = np.sqrt(2 * rf.diagnostics["cost"] / max(n_obs - 4 - len(model.theta) - 6 * len(obs.views), 1))
-            if sigma < 0.5 * noise_estimate:
-                prior = (centre_prior[0], centre_prior[1] * sigma / noise_estimate)
-                rf = refine_full(q_views, p3, rf.model, rf.K, rf.rvecs, rf.tvecs, centre_prior=prior, **opts)
-                rf.diagnostics["reweighted_prior"] = True
+        rf = refine_full(q_views, p3, model, K, rvecs, tvecs, image_size=obs.image_size, loss=loss, f_scale=f_scale,
+                         fix_centre=fix_centre, centre_prior=centre_prior, centre_sigma=centre_sigma)
         model, K, rvecs, tvecs = rf.model, rf.K, rf.rvecs, rf.tvecs
         diagnostics["refine"] = rf.diagnostics
+        c, (w, h) = model.centre, obs.image_size
+        if not fix_centre and (min(c[0], c[1]) < 1 or c[0] > w - 2 or c[1] > h - 2):
+            diagnostics.setdefault("warnings", []).append(
+                f"distortion centre ({c[0]:.1f}, {c[1]:.1f}) is held at the image border: the data would "
+                f"move it further out, so they barely determine it (narrow field of view, little distortion?); "
+                f"fix_centre=True or a smaller centre_sigma pins it")
+        fit = diagnostics.get("distortion_fit")
+        if isinstance(fit, dict) and fit.get("stage") == "refine":  # the distortion was fitted here
+            fit.update({k: rf.diagnostics[k] for k in ("success", "status", "message", "iterations", "cost",
+                                                        "rms_px")},
+                       view_rms_px=dict(zip(obs.names, rf.diagnostics["view_rms_px"])),
+                       noise_estimate_px=rf.diagnostics["noise_px"])
+            if not rf.diagnostics["success"]:
+                diagnostics.setdefault("warnings", []).append(
+                    f"distortion fit did not converge: {rf.diagnostics['message']}")
     if isinstance(model, PolynomialModel) and model.scale[0] == model.scale[1]:
         old = model
         model = model.rescaled(float(np.sqrt(K[0, 0] * K[1, 1])))  # coefficients on the focal length
@@ -106,10 +112,23 @@ def _finish(obs, model, method, options, diagnostics, t0, *, homographies=None, 
                   diagnostics.get("refine", {}).get("uncertainty")):
             if u is not None:
                 _rescale_uncertainty(u, old, model)
+    fit = diagnostics.get("distortion_fit")
+    if isinstance(fit, dict) and fit.get("stage") == "refine" and "uncertainty" in diagnostics.get("refine", {}):
+        fit["uncertainty"] = _marginal(diagnostics["refine"]["uncertainty"], model.theta_names)
     poses = {v.name: {"rvec": rvecs[j].tolist(), "tvec": tvecs[j].tolist()} for j, v in enumerate(obs.views)}
     diagnostics["seconds"] = time.perf_counter() - t0
     return Calibration(distortion=model, image_size=obs.image_size, camera_matrix=K, board=obs.board,
                        method=method, options=options, diagnostics=diagnostics, poses=poses)
+
+
+def _marginal(u: dict, names) -> dict:
+    """The part of an uncertainty dict (:func:`lenscal.fit.theta_uncertainty`) for ``names``: the
+    marginal standard deviations and correlations (K and poses integrated out, not fixed); the
+    condition number stays that of the whole problem."""
+    idx = [u["names"].index(n) for n in names if n in u["names"]]
+    corr = np.asarray(u["correlation"])[np.ix_(idx, idx)]
+    return dict(u, names=[u["names"][i] for i in idx], std=[u["std"][i] for i in idx], correlation=corr.tolist(),
+                marginal_of="refine")
 
 
 def _rescale_uncertainty(u: dict, old: PolynomialModel, new: PolynomialModel) -> None:
@@ -130,17 +149,19 @@ def hmldc(obs: Observations, *, model="polynomial", radial=2, tangential=True, p
           max_iter=200) -> Calibration:
     """Homography-constrained metric lens-distortion calibration (the default method).
 
-    Stages: closed-form start (:func:`initial_model`); joint fit of the coefficients and one
-    homography per view with the centre at the image centre; then (unless ``fix_centre``; with
-    ``refine="none"`` only, since the full refinement frees the centre itself) the same with the
-    centre free under a Gaussian prior of ``centre_sigma`` px about the image centre
-    ("auto" = 2 % of the image diagonal, 16 px at 640x480; None = no prior, pure ML); in the full
-    refinement the prior is about the principal point instead. The prior is weighted by the
-    noise estimated in the fixed-centre stage, so it vanishes on noise-free data; it keeps the
-    centre/tangential valley well posed under noise. Then Zhang on the undistorted corners, and
-    with ``refine="full"`` (default) a joint refinement of K, poses and distortion: a shared K and
-    6-DOF poses constrain the ideal image more than free homographies, and on held-out views of
-    the paper's simulation it is better at every level and noise tried (see the README).
+    Stages: closed-form start (:func:`initial_model`: per-view homographies and eq. 15, centre at
+    the image centre). With ``refine="none"``: the joint ML fit of the coefficients and one
+    homography per view in the distorted image, first with the centre fixed, then (unless
+    ``fix_centre``) with the centre free under a Gaussian prior of ``centre_sigma`` px about the
+    image centre ("auto" = 2 % of the image diagonal, 16 px at 640x480; None = no prior, pure ML),
+    weighted by the noise of the fixed-centre fit; then Zhang on the undistorted corners.
+    With ``refine="full"`` (default): Zhang on the closed-form undistorted corners, then the joint
+    ML refinement of K, poses and distortion with its own centre (:func:`lenscal.refine.refine_full`),
+    the prior about the principal point, its weight following the fit's own noise (so it vanishes
+    on noise-free data). A shared K and 6-DOF poses constrain the ideal image more than free
+    homographies; on held-out views of the paper's simulation it is better at every level and
+    noise tried (see the README), and the homography stage before it would only be a start: the
+    refinement reaches the same optimum from the closed form (equal or lower cost, tested).
 
     Options: ``radial`` 0-4, ``tangential``, ``prism``, ``fix_centre``, ``centre_sigma``, ``scale``
     (normalisation px during the fit, "auto" = half-diagonal; the result is re-expressed on the
@@ -169,19 +190,25 @@ def hmldc(obs: Observations, *, model="polynomial", radial=2, tangential=True, p
     p2 = obs.board.object_points()[:, :2]
     q_views = [v.corners for v in obs.views]
     m0, H0 = initial_model(q_views, p2, template)
-    common = dict(image_size=obs.image_size, loss=loss, f_scale=f_scale, max_iter=max_iter)
-    # with refine="full" this stage is only the start of the refinement and its noise estimate
-    loose = dict(ftol=1e-9, xtol=1e-8) if refine == "full" and not fix_centre else {}
-    fit = fit_homography_constrained(q_views, p2, m0, H0, fix_centre=True, **common, **loose)
-    stages = {"fixed_centre": _fit_summary(fit)}
     n_obs = 2 * sum(v.count for v in obs.views)
+    if refine == "full":
+        # the full refinement estimates everything jointly, the centre under a prior about the
+        # principal point that follows the fit's own noise; a homography-constrained fit first
+        # would only give it a start, and the closed form + Zhang is start enough (same optimum)
+        prior = None if (fix_centre or centre_sigma is None) else (template.centre, 0.0)
+        diag = {"initial": m0.params(), "stages": {},
+                "distortion_fit": {"stage": "refine", "centre_sigma_px": centre_sigma,
+                                   "scale_during_fit": float(template.scale[0])}}
+        return _finish(obs, m0, "hmldc", options, diag, t0, homographies=H0, refine="full", loss=loss,
+                       f_scale=f_scale, fix_centre=fix_centre, centre_prior=prior, centre_sigma=centre_sigma)
+    common = dict(image_size=obs.image_size, loss=loss, f_scale=f_scale, max_iter=max_iter)
+    fit = fit_homography_constrained(q_views, p2, m0, H0, fix_centre=True, **common)
+    stages = {"fixed_centre": _fit_summary(fit)}
     sigma_noise = np.sqrt(2 * fit.lm.cost / max(n_obs - fit.theta_free.size - 8 * len(obs.views), 1))
     prior = None
     if not fix_centre:
         prior = None if centre_sigma is None else (template.centre, sigma_noise / centre_sigma)
-    # with refine="full" the centre is freed in the final refinement (prior about the principal
-    # point), which reaches the same optimum: the free-centre homography stage would be redundant
-    if not fix_centre and refine != "full":
+    if not fix_centre:
         fit = fit_homography_constrained(q_views, p2, fit.model, fit.homographies, fix_centre=False,
                                          centre_prior=prior, **common)
         stages["free_centre"] = _fit_summary(fit)
@@ -205,9 +232,7 @@ def hmldc(obs: Observations, *, model="polynomial", radial=2, tangential=True, p
             "stages": stages, "initial": m0.params()}
     if not fit.lm.success:
         diag["warnings"] = [f"distortion fit did not converge: {fit.lm.message}"]
-    return _finish(obs, m, "hmldc", options, diag, t0, homographies=fit.homographies,
-                   refine=None if refine == "none" else refine, loss=loss, f_scale=f_scale,
-                   fix_centre=fix_centre, centre_prior=prior, noise_estimate=float(sigma_noise))
+    return _finish(obs, m, "hmldc", options, diag, t0, homographies=fit.homographies)
 
 
 def _fit_summary(fit) -> dict:

@@ -14,7 +14,7 @@ import numpy as np
 
 from .errors import EstimationError, InputError
 
-__all__ = ["project", "project_jacobians", "calibrate_pinhole", "PinholeResult", "solve_pnp",
+__all__ = ["project", "project_jacobians", "project_views", "rodrigues", "calibrate_pinhole", "PinholeResult", "solve_pnp",
            "homography_from_pose", "fit_homography", "apply_homography", "zhang_closed_form",
            "pose_from_homography", "refine_pinhole", "calibrate_from_homographies", "fit_homographies_dlt"]
 
@@ -39,6 +39,74 @@ def project_jacobians(p_board, K, rvec, tvec):
     n = len(p_board)
     J = J.reshape(n, 2, -1)
     return q.reshape(n, 2), J[:, :, :6], J[:, :, 6:10]
+
+
+def rodrigues(rvecs, jacobian=False):
+    """Rotation matrices (V, 3, 3) of Rodrigues vectors ``rvecs`` (V, 3) (OpenCV's convention),
+    and with ``jacobian`` their derivatives ``dR[v, i] = dR/d rvec_i`` (V, 3, 3, 3), by
+    Gallego & Yezzi's formula ``dR/dv_i = (v_i [v]x + [v x (I - R) e_i]x) R / |v|^2``
+    (``[e_i]x`` at |v| -> 0)."""
+    v = np.asarray(rvecs, float).reshape(-1, 3)
+    th = np.linalg.norm(v, axis=1)
+    small = th < 1e-12
+    ths = np.where(small, 1.0, th)
+    k = v / ths[:, None]
+    Kx = _skew(k)
+    s, c = np.sin(th)[:, None, None], np.cos(th)[:, None, None]
+    R = np.eye(3) + s * Kx + (1 - c) * (Kx @ Kx)
+    if not jacobian:
+        return R, None
+    I = np.eye(3)
+    a = np.einsum("ab,vbi->via", I, I - R)  # (V, i, 3): (I - R) e_i
+    cr = np.cross(v[:, None, :], a)  # (V, i, 3): v x (I - R) e_i
+    M = v[:, :, None, None] * _skew(v)[:, None] + _skew(cr)  # (V, i, 3, 3)
+    dR = M @ R[:, None] / np.where(small, 1.0, th ** 2)[:, None, None, None]
+    if small.any():
+        dR[small] = _skew(np.eye(3))[None]
+    return R, dR
+
+
+def _skew(w):
+    """Cross-product matrices (..., 3, 3) of vectors w (..., 3)."""
+    w = np.asarray(w, float)
+    S = np.zeros(w.shape[:-1] + (3, 3))
+    S[..., 0, 1], S[..., 0, 2] = -w[..., 2], w[..., 1]
+    S[..., 1, 0], S[..., 1, 2] = w[..., 2], -w[..., 0]
+    S[..., 2, 0], S[..., 2, 1] = -w[..., 1], w[..., 0]
+    return S
+
+
+def project_views(p3, starts, K, rvecs, tvecs, jacobian=True):
+    """Ideal pixels (N, 2) of board points ``p3`` (N, 3), view j owning rows
+    ``starts[j]:starts[j+1]``, with poses ``rvecs``/``tvecs`` (V, 3), zero skew. With ``jacobian``
+    also d q / d(rvec, tvec) of each point's own view (N, 2, 6) and d q / d(fx, fy, cx, cy) (N, 2, 4).
+    Vectorised over points (one small matrix product per view)."""
+    p3 = np.asarray(p3, float)
+    R, dR = rodrigues(rvecs, jacobian)
+    t = np.asarray(tvecs, float).reshape(-1, 3)
+    V = len(R)
+    # one matrix product per view, component-major: rows X Y Z, then d X_a / d rvec_i at 3 + a*3 + i
+    ops = np.concatenate([R] + ([dR.transpose(0, 2, 1, 3).reshape(V, 9, 3)] if jacobian else []), axis=1)
+    out = np.empty((ops.shape[1], len(p3)))
+    for j in range(V):
+        out[:, starts[j]:starts[j + 1]] = ops[j] @ p3[starts[j]:starts[j + 1]].T
+    out[:3] += np.repeat(t, np.diff(starts), axis=0).T
+    iz = 1.0 / out[2]
+    x, y = out[0] * iz, out[1] * iz
+    fx, fy = K[0, 0], K[1, 1]
+    q = np.column_stack([fx * x + K[0, 2], fy * y + K[1, 2]])
+    if not jacobian:
+        return q, None, None
+    D = out[3:].reshape(3, 3, -1)  # (a, i, N) = d X_a / d rvec_i
+    fxz, fyz = fx * iz, fy * iz
+    J = np.zeros((2, 10, len(p3)))  # (coordinate, [rvec, tvec, fx, fy, cx, cy], point)
+    J[0, :3] = fxz * (D[0] - x * D[2])
+    J[1, :3] = fyz * (D[1] - y * D[2])
+    J[0, 3], J[0, 5] = fxz, -fxz * x
+    J[1, 4], J[1, 5] = fyz, -fyz * y
+    J[0, 6], J[1, 7], J[0, 8], J[1, 9] = x, y, 1.0, 1.0
+    J = J.transpose(2, 0, 1).copy()
+    return q, J[:, :, :6], J[:, :, 6:]
 
 
 def homography_from_pose(K, rvec, tvec) -> np.ndarray:
@@ -93,7 +161,7 @@ def fit_homographies_dlt(p_src, q_views) -> np.ndarray:
     one, zero = np.ones_like(a), np.zeros_like(a)
     r1 = np.stack([a, b, one, zero, zero, zero, -u * a, -u * b, -u], -1) * w[..., None]
     r2 = np.stack([zero, zero, zero, a, b, one, -v * a, -v * b, -v], -1) * w[..., None]
-    M = np.einsum("vni,vnj->vij", r1, r1) + np.einsum("vni,vnj->vij", r2, r2)
+    M = r1.transpose(0, 2, 1) @ r1 + r2.transpose(0, 2, 1) @ r2
     _, vecs = np.linalg.eigh(M)
     Hn = vecs[:, :, 0].reshape(V, 3, 3)
     Tq_inv = np.zeros((V, 3, 3))
@@ -223,7 +291,7 @@ def pose_from_homography(K, H):
     return cv2.Rodrigues(R)[0].ravel(), t
 
 
-def refine_pinhole(q_ideal_views, p_board, K0, rvecs0, tvecs0, *, max_iter=50):
+def refine_pinhole(q_ideal_views, p_board, K0, rvecs0, tvecs0, *, max_iter=50, ftol=1e-12, xtol=1e-12):
     """ML refinement of (fx, fy, cx, cy) and every pose on ideal pixels (zero skew), by lenscal.lm.
 
     Returns ``(PinholeResult, LMResult)``.
@@ -232,10 +300,10 @@ def refine_pinhole(q_ideal_views, p_board, K0, rvecs0, tvecs0, *, max_iter=50):
     p_board = np.asarray(p_board, float)
     masks = [np.all(np.isfinite(q), 1) for q in q_ideal_views]
     obs = [np.asarray(q, float)[m] for q, m in zip(q_ideal_views, masks)]
-    pts = [p_board[m] for m in masks]
+    p_all = np.concatenate([p_board[m] for m in masks])
     V = len(obs)
     counts = np.array([len(o) for o in obs])
-    starts = 2 * np.concatenate([[0], np.cumsum(counts)])
+    starts = np.concatenate([[0], np.cumsum(counts)])
     q_all = np.concatenate(obs).ravel()
 
     def unpack(x):
@@ -244,21 +312,15 @@ def refine_pinhole(q_ideal_views, p_board, K0, rvecs0, tvecs0, *, max_iter=50):
 
     def residual(x, jac):
         K, poses = unpack(x)
-        qs, Gs, Ls = [], [], []
-        for j in range(V):
-            q, dpose, dk = project_jacobians(pts[j], K, poses[j, :3], poses[j, 3:])
-            qs.append(q)
-            if jac:
-                Gs.append(dk.reshape(-1, 4))
-                Ls.append(dpose.reshape(-1, 6))
-        r = np.concatenate(qs).ravel() - q_all
+        q, dpose, dk = project_views(p_all, starts, K, poses[:, :3], poses[:, 3:], jacobian=jac)
+        r = q.ravel() - q_all
         if not jac:
             return r
-        return r, BlockJacobian(np.vstack(Gs), np.vstack(Ls), starts)
+        return r, BlockJacobian(dk.reshape(-1, 4), dpose.reshape(-1, 6), 2 * starts)
 
     x0 = np.concatenate([[K0[0, 0], K0[1, 1], K0[0, 2], K0[1, 2]],
                          np.column_stack([rvecs0, tvecs0]).ravel()])
-    res = levenberg_marquardt(residual, x0, max_iter=max_iter, ftol=1e-12, xtol=1e-12)
+    res = levenberg_marquardt(residual, x0, max_iter=max_iter, ftol=ftol, xtol=xtol)
     K, poses = unpack(res.x)
     rms = float(np.sqrt(2 * res.cost / max(counts.sum(), 1)))
     return PinholeResult(K, poses[:, :3].copy(), poses[:, 3:].copy(), rms), res
