@@ -326,3 +326,22 @@ def test_nonfinite_trial_step_is_rejected_not_accepted():
     out = levenberg_marquardt(res, [-2.9], lambda0=1e-12)
     assert out.success, out.message
     np.testing.assert_allclose(out.x, [np.log(2.0)], atol=1e-10)
+
+
+def test_rejected_steps_at_the_rounding_level_stop_as_ftol():
+    """Near the minimum the model's predicted decrease and the trial's actual one are both below
+    ftol: stop there (MINPACK's ftol test) instead of raising the damping through dozens of
+    rejected trials. Here every trial residual is 1e-14 larger in magnitude than the smooth one (what
+    rounding in a large sum does), so no step below that is ever accepted."""
+    rng = np.random.default_rng(0)
+    A = rng.normal(size=(200, 5))
+    b = A @ np.arange(1.0, 6.0) + rng.normal(size=200)
+
+    def res(x, jac):
+        r = A @ x - b
+        return (r, A) if jac else r + 1e-14 * np.sign(r)  # |r| + 1e-14: always worse
+
+    out = levenberg_marquardt(res, np.zeros(5), ftol=1e-12, gtol=0, xtol=0)
+    assert out.status == "ftol" and out.success
+    assert out.nfev < 10, out.nfev  # without the test: 17 evaluations, damping raised to 1e16
+    np.testing.assert_allclose(out.x, np.linalg.lstsq(A, b, rcond=None)[0], atol=1e-6)

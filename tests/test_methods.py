@@ -135,3 +135,48 @@ def test_bad_options(sim_hard):
 def test_too_few_views(sim_hard):
     with pytest.raises(InsufficientDataError, match="at least 3 views"):
         hmldc(sim_hard.train.subset([0, 1]))
+
+
+def test_centre_prior_weight_follows_the_fits_noise(sim_hard):
+    """The default full refinement weights the centre prior by its own noise estimate: at the
+    solution the weight is sigma_hat / centre_sigma (the fixed point, MAP with unknown noise)."""
+    c = hmldc(sim_hard.train)
+    r = c.diagnostics["refine"]
+    sigma_c = 0.02 * np.hypot(*SIZE)
+    assert r["centre_prior"]["sigma_px"] == pytest.approx(sigma_c)
+    assert r["centre_prior"]["weight"] == pytest.approx(r["noise_px"] / sigma_c, rel=1e-9)
+    assert r["noise_px"] == pytest.approx(0.155, rel=0.05)  # the simulator's rms noise per coordinate
+    fit = c.diagnostics["distortion_fit"]
+    assert fit["stage"] == "refine" and fit["success"] and set(fit["view_rms_px"]) == set(sim_hard.train.names)
+    assert fit["uncertainty"]["names"] == list(c.distortion.theta_names)
+
+
+def test_full_refinement_reaches_the_homography_fit_optimum():
+    """Starting the full refinement from the closed form (default) or from the homography-
+    constrained fit (the longer route) ends at the same optimum: equal cost and field error."""
+    from lenscal.refine import refine_full
+    sim = simulate("soft", 0.5, rng=3)
+    direct = hmldc(sim.train)
+    staged = hmldc(sim.train, refine="none")
+    rv = np.array([staged.poses[n]["rvec"] for n in sim.train.names])
+    tv = np.array([staged.poses[n]["tvec"] for n in sim.train.names])
+    sigma_c = 0.02 * np.hypot(*SIZE)
+    rf = refine_full([v.corners for v in sim.train.views], sim.train.board.object_points(), staged.distortion,
+                     staged.camera_matrix, rv, tv, image_size=SIZE, centre_prior=((319.5, 239.5), 0.0),
+                     centre_sigma=sigma_c)
+    assert direct.diagnostics["refine"]["cost"] <= rf.diagnostics["cost"] * (1 + 1e-7)
+    f_direct = field_error(direct.distortion, sim.camera.distortion, SIZE)["rms"]
+    f_staged = field_error(rf.model, sim.camera.distortion, SIZE)["rms"]
+    assert f_direct == pytest.approx(f_staged, rel=0.05, abs=2e-3)
+
+
+def test_centre_held_at_the_border_is_a_warning(shared_data):
+    """A narrow lens (f ~ 2600 px) with little distortion: the data would push the centre out
+    of the image; the barrier holds it and the calibration says so."""
+    from lenscal.observations import load_observations
+    obs = load_observations(shared_data / "opencsp-checkerboard" / "corners.opencv.json", skip_empty=True)
+    c = hmldc(obs)
+    w, h = obs.image_size
+    assert 0 <= c.distortion.centre[0] <= w - 1 and 0 <= c.distortion.centre[1] <= h - 1
+    assert any("image border" in s for s in c.diagnostics.get("warnings", []))
+    assert not any("image border" in s for s in hmldc(obs, fix_centre=True).diagnostics.get("warnings", []))
