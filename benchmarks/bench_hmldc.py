@@ -2,8 +2,9 @@
 
     python benchmarks/bench_hmldc.py [--seeds 5] [--repeat 3]
 
-Prints markdown tables: (1) seconds for 15 views x 1120 corners, best of --repeat, with the ratio
-to cv2.calibrateCamera (k1 k2 p1 p2) on the same points in the same process; (2) field error
+Prints markdown tables: (1) seconds (wall and CPU, best of --repeat) for 15 views x 1120 corners
+of simulate(level, sigma, rng=0), with the ratios to cv2.calibrateCamera (k1 k2 p1 p2, OpenCV's
+default termination) on the same points in the same process; (2) field error
 (residual distortion over a 33x25 grid of the whole image after removing the best homography,
 px RMS) for hard sigma=0.1 and soft sigma=0.5, mean over seeds; (3) noise-free parameter errors.
 """
@@ -34,12 +35,14 @@ def hmldc(obs, **options):
 
 
 def best_time(fn, repeat):
-    ts = []
+    """Best wall and best CPU (process) seconds of ``repeat`` runs, and the last result."""
+    walls, cpus = [], []
     for _ in range(repeat):
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.process_time()
         out = fn()
-        ts.append(time.perf_counter() - t)
-    return min(ts), out
+        walls.append(time.perf_counter() - t)
+        cpus.append(time.process_time() - c)
+    return min(walls), min(cpus), out
 
 
 def main():
@@ -47,14 +50,15 @@ def main():
     ap.add_argument("--seeds", type=int, default=5)
     ap.add_argument("--repeat", type=int, default=3)
     a = ap.parse_args()
-    sim = simulate("hard", 0.1, rng=0)
-    t_cv, _ = best_time(lambda: opencv(sim), a.repeat)
-    print("| method (hard, sigma=0.1, 15 x 1120 corners) | seconds | ratio to cv2.calibrateCamera |")
-    print("|---|---|---|")
-    print(f"| cv2.calibrateCamera k1 k2 p1 p2 | {t_cv:.3f} | 1.00 |")
-    for name, opts in (("hmldc (default, refine=full)", {}), ("hmldc refine=none", {"refine": "none"})):
-        t, _ = best_time(lambda: hmldc(sim.train, **opts), a.repeat)
-        print(f"| {name} | {t:.3f} | {t / t_cv:.2f} |")
+    print("| data (15 x 1120 corners) | method | wall s | CPU s | wall ratio to cv2.calibrateCamera | CPU ratio |")
+    print("|---|---|---|---|---|---|")
+    for level, sigma in (("hard", 0.1), ("soft", 0.5), ("hard", 0.5), ("hard", 1.0)):
+        sim = simulate(level, sigma, rng=0)
+        w_cv, c_cv, _ = best_time(lambda: opencv(sim), a.repeat)
+        print(f"| {level} {sigma} | cv2.calibrateCamera k1 k2 p1 p2 | {w_cv:.3f} | {c_cv:.3f} | 1.00 | 1.00 |")
+        for name, opts in (("hmldc (default, refine=full)", {}), ("hmldc refine=none", {"refine": "none"})):
+            w, c, _ = best_time(lambda: hmldc(sim.train, **opts), a.repeat)
+            print(f"| {level} {sigma} | {name} | {w:.3f} | {c:.3f} | {w / w_cv:.2f} | {c / c_cv:.2f} |")
     print()
     print(f"| level, sigma | hmldc field RMS px | hmldc refine=none | OpenCV k1k2p1p2 | hmldc / OpenCV |  (mean of {a.seeds} seeds)")
     print("|---|---|---|---|---|")

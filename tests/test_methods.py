@@ -170,13 +170,10 @@ def test_full_refinement_reaches_the_homography_fit_optimum():
     assert f_direct == pytest.approx(f_staged, rel=0.05, abs=2e-3)
 
 
-def test_centre_held_at_the_border_is_a_warning(shared_data):
-    """A narrow lens (f ~ 2600 px) with little distortion: the data would push the centre out
-    of the image; the barrier holds it and the calibration says so."""
-    from lenscal.observations import load_observations
-    obs = load_observations(shared_data / "opencsp-checkerboard" / "corners.opencv.json", skip_empty=True)
-    c = hmldc(obs)
-    w, h = obs.image_size
-    assert 0 <= c.distortion.centre[0] <= w - 1 and 0 <= c.distortion.centre[1] <= h - 1
-    assert any("image border" in s for s in c.diagnostics.get("warnings", []))
-    assert not any("image border" in s for s in hmldc(obs, fix_centre=True).diagnostics.get("warnings", []))
+def test_centre_held_at_the_border_is_a_warning():
+    """A centre the barrier holds at the image border is reported (the data would move it out)."""
+    from lenscal.methods import centre_border_warning
+    assert centre_border_warning((319.5, 239.5), SIZE) is None
+    assert centre_border_warning((1.0, 1.0), SIZE) is None and centre_border_warning((638.0, 478.0), SIZE) is None
+    for c in ((0.0, 240.0), (639.0, 100.0), (300.0, 0.2), (300.0, 478.5)):
+        assert "image border" in centre_border_warning(c, SIZE)

@@ -90,12 +90,9 @@ def _finish(obs, model, method, options, diagnostics, t0, *, homographies=None, 
                          fix_centre=fix_centre, centre_prior=centre_prior, centre_sigma=centre_sigma)
         model, K, rvecs, tvecs = rf.model, rf.K, rf.rvecs, rf.tvecs
         diagnostics["refine"] = rf.diagnostics
-        c, (w, h) = model.centre, obs.image_size
-        if not fix_centre and (min(c[0], c[1]) < 1 or c[0] > w - 2 or c[1] > h - 2):
-            diagnostics.setdefault("warnings", []).append(
-                f"distortion centre ({c[0]:.1f}, {c[1]:.1f}) is held at the image border: the data would "
-                f"move it further out, so they barely determine it (narrow field of view, little distortion?); "
-                f"fix_centre=True or a smaller centre_sigma pins it")
+        warning = None if fix_centre else centre_border_warning(model.centre, obs.image_size)
+        if warning:
+            diagnostics.setdefault("warnings", []).append(warning)
         fit = diagnostics.get("distortion_fit")
         if isinstance(fit, dict) and fit.get("stage") == "refine":  # the distortion was fitted here
             fit.update({k: rf.diagnostics[k] for k in ("success", "status", "message", "iterations", "cost",
@@ -119,6 +116,17 @@ def _finish(obs, model, method, options, diagnostics, t0, *, homographies=None, 
     diagnostics["seconds"] = time.perf_counter() - t0
     return Calibration(distortion=model, image_size=obs.image_size, camera_matrix=K, board=obs.board,
                        method=method, options=options, diagnostics=diagnostics, poses=poses)
+
+
+def centre_border_warning(centre, image_size, margin=1.0):
+    """The warning for a distortion centre within ``margin`` px of the image border (where the
+    barrier of :func:`lenscal.fit.centre_barrier` holds it), else None."""
+    c, (w, h) = np.asarray(centre, float), image_size
+    if min(c[0], c[1]) >= margin and c[0] <= w - 1 - margin and c[1] <= h - 1 - margin:
+        return None
+    return (f"distortion centre ({c[0]:.1f}, {c[1]:.1f}) is held at the image border: the data would move "
+            f"it further out, so they barely determine it (narrow field of view, little distortion?); "
+            f"fix_centre=True or a smaller centre_sigma pins it")
 
 
 def _marginal(u: dict, names) -> dict:

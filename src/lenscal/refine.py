@@ -51,7 +51,9 @@ def refine_full(q_views, p_board, model: DistortionModel, K, rvecs, tvecs, *, im
     ``ftol``: relative cost decrease that stops the LM. With M residuals of noise sigma the cost is
     about M sigma^2 / 2, so 1e-9 is a change of chi^2 by ~1e-9 M (3e-5 for 15 views of 1120
     corners): statistically nothing, and about the accuracy of the first-order transfer's
-    Jacobian at 1-2 px noise (tighter only spends rejected steps on round-off).
+    Jacobian at 1-2 px noise (tighter only spends rejected steps on round-off). The damping starts
+    at 1e-6 (of the Moré scale): from Zhang's closed-form start the first Gauss-Newton steps are
+    good (13.9 -> 10.2 LM iterations on average over 15 simulated data sets vs 1e-4, same optima).
     """
     if model.closed_form != "undistort":
         exact = True
@@ -115,7 +117,7 @@ def refine_full(q_views, p_board, model: DistortionModel, K, rvecs, tvecs, *, im
     x0 = np.concatenate([[K[0, 0], K[1, 1], K[0, 2], K[1, 2]], from_theta(model.theta),
                          np.column_stack([rvecs, tvecs]).ravel()])
     res = levenberg_marquardt(residual, x0, loss=loss, f_scale=f_scale, loss_group=2, max_iter=max_iter,
-                              ftol=ftol, xtol=1e-10, gtol=1e-10)
+                              ftol=ftol, xtol=1e-10, gtol=1e-10, lambda0=1e-6)
     Kx, theta, poses = unpack(res.x)
     rr = res.residual[:2 * N].reshape(N, 2)
     diag = {"success": res.success, "status": res.status, "message": res.message, "iterations": res.nit,
