@@ -2,10 +2,13 @@
 
 Prints:
 1. per-view time of ``correct_points`` on the 15 training views (28x40 corners) of
-   ``simulate("hard", 0.1, rng=0)``: wall and CPU (process) time, mean and max, LM iterations,
-   normal-matrix factorisations, corner motion; for both parametrisations;
-2. one normal-equation solve: the banded-arrow solver vs the LM's generic ``solve_normal``
-   (SuperLU, minimum-degree ordering);
+   ``simulate("hard", sigma, rng=123)`` for sigma 0, 0.5 and 1.0: wall and CPU (process) time,
+   mean and max, LM iterations, CG iterations, direct factorisations, corner motion; for the
+   default linear solver (block-preconditioned CG, falling back to the banded direct solver)
+   and for the direct solver alone (``linear_solver="banded"``), with the largest difference
+   of the corrected corners between the two;
+2. one normal-equation solve: CG, the banded-arrow direct solver and the LM's generic
+   ``solve_normal`` (SuperLU, minimum-degree ordering);
 3. the field error (``lenscal.evaluate.field_error``, RMS px) of ``mldc`` vs ``hmldc`` on
    ``simulate("hard", 0.0, rng=1)`` and ``simulate("hard", 0.1, rng=0)``.
 
@@ -32,18 +35,17 @@ from lenscal.synthetic import simulate
 def bench_views(sim, **kw):
     board = sim.train.board
     correct_points(sim.train.views[0].corners, board, **kw)  # warm-up (imports, BLAS threads)
-    wall, cpu, its, fac, moved, ok = [], [], [], [], [], 0
+    wall, cpu, rows, q = [], [], [], []
     for v in sim.train.views:
         t, c = time.perf_counter(), time.process_time()
         res = correct_points(v.corners, board, **kw)
         wall.append(time.perf_counter() - t)
         cpu.append(time.process_time() - c)
-        its.append(res.iterations)
-        fac.append(res.factorisations)
-        moved.append(res.moved_rms)
-        ok += res.success
-    return dict(wall=np.array(wall), cpu=np.array(cpu), its=np.array(its), fac=np.array(fac),
-                moved=np.array(moved), ok=ok)
+        rows.append((res.iterations, res.cg_iterations, res.factorisations, res.moved_rms, res.success))
+        q.append(res.q_corrected)
+    its, cg, fac, moved, ok = (np.array(a) for a in zip(*rows))
+    return dict(wall=np.array(wall), cpu=np.array(cpu), its=its, cg=cg, fac=fac, moved=moved,
+                ok=int(ok.sum()), q=q)
 
 
 def _one_blas_thread():
@@ -55,15 +57,16 @@ def _one_blas_thread():
     return threadpool_limits(1, user_api="blas")
 
 
-def bench_solve(sim, reps=5):
-    p = correction_problem(sim.train.views[0].corners, sim.train.board)
+def bench_solve(sim, reps=5, damping=1.0):
+    p = correction_problem(sim.train.views[0].corners, sim.train.board, linear_solver="pcg")
     r, J = p.residual(p.x0, True)
     A = (J.T @ J).tocsc()
-    A = (A + sp.diags(1e-2 * A.diagonal())).tocsc()
+    A = (A + sp.diags(damping * A.diagonal())).tocsc()  # the LM's first system (lambda0 = 1)
     b = -(J.T @ r)
     out = {}
     with _one_blas_thread():  # as correct_points runs it
-        for name, f in (("banded-arrow (this module)", p.solver), ("solve_normal (SuperLU, MMD)", solve_normal)):
+        for name, f in (("block-preconditioned CG", p.solver), ("banded-arrow direct", p.solver.direct),
+                        ("solve_normal (SuperLU, MMD)", solve_normal)):
             f(A, b)
             ts = []
             for _ in range(reps):
@@ -71,7 +74,7 @@ def bench_solve(sim, reps=5):
                 x = f(A, b)
                 ts.append(time.process_time() - c)
             out[name] = (min(ts), float(np.linalg.norm(A @ x - b) / np.linalg.norm(b)))
-    return out, p.solver.n, p.solver.kd
+    return out, p.solver.direct.n, p.solver.direct.kd
 
 
 def main(argv=None):
@@ -79,19 +82,33 @@ def main(argv=None):
     ap.add_argument("--no-methods", action="store_true", help="skip the mldc/hmldc field errors")
     args = ap.parse_args(argv)
 
+    print("correct_points per view, simulate('hard', sigma, rng=123): 15 views x 1120 corners, "
+          "offsets, lambda0=1 (the defaults)")
+    print(f"{'sigma':>5s} {'linear solver':14s} {'wall mean':>9s} {'wall max':>8s} {'cpu mean':>8s} "
+          f"{'cpu max':>7s} {'iter':>5s} {'iter max':>8s} {'CG it/LM it':>11s} {'factor':>6s} {'moved px':>8s} "
+          f"{'ok':>5s} {'max |dq| px':>11s}")
+    cpu_means = {}
+    for sigma in (0.0, 0.5, 1.0):
+        sim = simulate("hard", sigma, rng=123)
+        runs = {}
+        for label in ("auto", "banded"):
+            runs[label] = s = bench_views(sim, linear_solver=label)
+            cpu_means.setdefault(label, []).append(s["cpu"].mean())
+            dq = max(float(np.nanmax(np.abs(a - b))) for a, b in zip(runs["auto"]["q"], s["q"]))
+            print(f"{sigma:5.1f} {('CG (default)' if label == 'auto' else 'banded direct'):14s} "
+                  f"{1e3 * s['wall'].mean():7.0f}ms {1e3 * s['wall'].max():6.0f}ms {1e3 * s['cpu'].mean():6.0f}ms "
+                  f"{1e3 * s['cpu'].max():5.0f}ms {s['its'].mean():5.1f} {s['its'].max():8d} "
+                  f"{s['cg'].sum() / max(s['its'].sum(), 1):11.1f} {s['fac'].mean():6.1f} {s['moved'].mean():8.2f} "
+                  f"{s['ok']:>3d}/15 {dq if label != 'auto' else 0.0:11.1e}")
+    for label, v in cpu_means.items():
+        print(f"mean CPU per view over sigma 0, 0.5, 1 ({label}): {1e3 * np.mean(v):.0f} ms")
     sim = simulate("hard", 0.1, rng=0)
-    print("correct_points on simulate('hard', 0.1, rng=0): 15 views x 1120 corners")
-    print(f"{'setting':34s} {'wall mean':>9s} {'wall max':>9s} {'cpu mean':>9s} {'cpu max':>8s} "
-          f"{'iter mean':>9s} {'iter max':>8s} {'factor':>6s} {'moved px':>8s} {'ok':>5s}")
-    for label, kw in (("offsets, lambda0=1 (default)", {}),
-                      ("points, lambda0=1e-4 (literal)", dict(parametrisation="points", lambda0=1e-4))):
-        s = bench_views(sim, **kw)
-        print(f"{label:34s} {1e3 * s['wall'].mean():7.0f}ms {1e3 * s['wall'].max():7.0f}ms "
-              f"{1e3 * s['cpu'].mean():7.0f}ms {1e3 * s['cpu'].max():6.0f}ms {s['its'].mean():9.1f} "
-              f"{s['its'].max():8d} {s['fac'].mean():6.1f} {s['moved'].mean():8.2f} {s['ok']:>3d}/15")
+    s = bench_views(sim, parametrisation="points", lambda0=1e-4)
+    print(f"points, lambda0=1e-4 (literal), sigma 0.1 rng=0, banded direct: cpu mean {1e3 * s['cpu'].mean():.0f} ms, "
+          f"{s['its'].mean():.1f} iterations, moved {s['moved'].mean():.2f} px, ok {s['ok']}/15")
 
     solves, n, kd = bench_solve(sim)
-    print(f"\none normal-equation solve ({n} unknowns, band half-width {kd} + border), CPU time:")
+    print(f"\none normal-equation solve, lambda=1 ({n} unknowns, band half-width {kd} + border), CPU time:")
     for name, (t, rel) in solves.items():
         print(f"  {name:30s} {1e3 * t:7.1f} ms   relative residual {rel:.1e}")
 

@@ -50,20 +50,70 @@ def test_jacobian_matches_central_differences(parametrisation, shape):
     assert np.abs(Jd - Jn).max() < 1e-6 * np.abs(Jd).max()
 
 
+def _damped_normal_system(p, damping=1e-3, seed=1):
+    r, J = p.residual(p.x0, True)
+    A = (J.T @ J).tocsc()
+    A = (A + sp.diags(damping * A.diagonal())).tocsc()
+    return A, np.random.default_rng(seed).normal(size=A.shape[0])
+
+
 @pytest.mark.parametrize("parametrisation", PARAMETRISATIONS)
-@pytest.mark.parametrize("shape", [(6, 8), (8, 6)])
+@pytest.mark.parametrize("shape", [(6, 8), (8, 6), (12, 16)])  # (12, 16): kd >= 32, blocked border solve
 def test_banded_arrow_solver_matches_a_dense_solve(parametrisation, shape):
     board = Board(rows=shape[0], cols=shape[1])
     q = with_gaps(small_view("hard", 0.2, rng=4, board=board), board)
-    p = correction_problem(q, board, parametrisation=parametrisation)
-    r, J = p.residual(p.x0, True)
-    A = (J.T @ J).tocsc()
-    A = (A + sp.diags(1e-3 * A.diagonal())).tocsc()
-    b = np.random.default_rng(1).normal(size=A.shape[0])
+    p = correction_problem(q, board, parametrisation=parametrisation, linear_solver="banded")
+    A, b = _damped_normal_system(p)
     x = p.solver(A, b)
     x_ref = np.linalg.solve(A.toarray(), b)
     np.testing.assert_allclose(x, x_ref, rtol=0, atol=1e-9 * np.abs(x_ref).max())
     assert p.solver.kd < p.solver.nb  # a real band, not a dense matrix in disguise
+    assert p.solver.factorisations == 1
+
+
+@pytest.mark.parametrize("parametrisation", PARAMETRISATIONS)
+@pytest.mark.parametrize("shape", [(6, 8), (8, 6), (12, 16)])
+@pytest.mark.parametrize("damping", [1e-1, 1e-3, 1e-7])
+def test_pcg_solver_matches_a_dense_solve_without_factorising(parametrisation, shape, damping):
+    board = Board(rows=shape[0], cols=shape[1])
+    q = with_gaps(small_view("hard", 0.2, rng=4, board=board), board)
+    p = correction_problem(q, board, parametrisation=parametrisation, linear_solver="pcg")
+    A, b = _damped_normal_system(p, damping)
+    p.solver.maxit = 2000  # at the start with little damping CG needs more than in the LM (50)
+    x = p.solver(A, b)
+    x_ref = np.linalg.solve(A.toarray(), b)
+    # rtol 1e-10 in the preconditioner's norm; the error is largest along the weak directions
+    assert np.linalg.norm(x - x_ref) <= 1e-6 * np.linalg.norm(x_ref)
+    assert p.solver.cg_iterations > 0 and p.solver.fallbacks == 0 and p.solver.factorisations == 0
+    assert not p.solver(A, np.zeros_like(b)).any() and p.solver.fallbacks == 0
+
+
+def test_pcg_solver_falls_back_to_the_direct_solver_and_retries_later():
+    board = Board(rows=12, cols=16)
+    p = correction_problem(small_view("hard", 0.2, rng=4, board=board), board, linear_solver="pcg")
+    A, b = _damped_normal_system(p, 1e-6)
+    x_ref = np.linalg.solve(A.toarray(), b)
+    s = p.solver
+    s.maxit = 3  # CG cannot converge in 3 iterations: the direct solver answers
+    for k in range(3):  # fallback, then one skipped CG attempt (direct), then CG tried again
+        np.testing.assert_allclose(s(A, b), x_ref, rtol=0, atol=1e-9 * np.abs(x_ref).max())
+    assert s.fallbacks == 3 and s.factorisations == 3 and s.cg_iterations > 3
+
+
+def test_blocked_band_solve_matches_lapack():
+    from scipy.linalg import lapack
+
+    from lenscal.correction import _band_upper_solve_t
+    rng = np.random.default_rng(2)
+    for n, kd, m in ((250, 40, 9), (240, 40, 12), (100, 5, 3), (300, 33, 40)):
+        ab = np.asfortranarray(0.1 * rng.normal(size=(kd + 1, n)))
+        ab[kd] = 1.0 + kd  # diagonally dominant: positive definite
+        U, info = lapack.dpbtrf(ab)
+        assert info == 0
+        C = rng.normal(size=(n, m))
+        W_ref, _ = lapack.dtbtrs(U, C, uplo="U", trans="T")
+        W = _band_upper_solve_t(U, np.asfortranarray(C.copy()))
+        np.testing.assert_allclose(W, W_ref, rtol=0, atol=1e-12 * np.abs(W_ref).max())
 
 
 def test_solver_reports_an_indefinite_matrix_as_none():
@@ -115,6 +165,11 @@ def test_full_size_view_is_corrected(sim_hard):
     assert res.success and res.n_points == 1120 and res.n_lines == 68 and res.n_quadruples == 2036
     assert straightness(res.q_corrected, sim_hard.train.board).max < 1e-6
     assert res.iterations <= 30
+    assert res.factorisations == 0 and res.cg_iterations > 0  # CG did every step
+    # the direct solver takes the same LM path: the same zero of eq. 12, to far below a pixel
+    ref = correct_points(v.corners, sim_hard.train.board, linear_solver="banded")
+    assert ref.iterations == res.iterations and ref.factorisations == ref.iterations
+    assert np.abs(ref.q_corrected - res.q_corrected).max() < 1e-4
 
 
 @pytest.mark.parametrize("parametrisation", PARAMETRISATIONS)
@@ -153,6 +208,8 @@ def test_bad_input_raises_input_error_with_a_clear_message():
         correct_points(q, SMALL, atol=-1.0)
     with pytest.raises(InputError, match="parametrisation"):
         correct_points(q, SMALL, parametrisation="lines")
+    with pytest.raises(InputError, match="linear_solver"):
+        correct_points(q, SMALL, linear_solver="lu")
 
 
 def test_non_convergence_is_reported_not_raised():

@@ -345,3 +345,21 @@ def test_rejected_steps_at_the_rounding_level_stop_as_ftol():
     assert out.status == "ftol" and out.success
     assert out.nfev < 10, out.nfev  # without the test: 17 evaluations, damping raised to 1e16
     np.testing.assert_allclose(out.x, np.linalg.lstsq(A, b, rcond=None)[0], atol=1e-6)
+
+
+def test_atol_stops_an_exact_fit():
+    """A zero-residual problem: with atol the LM stops once every residual is below it."""
+    x_true = np.array([1.0, -2.0])
+
+    def res(x, jac):
+        r = np.array([x[0] - x_true[0], 10 * (x[1] - x_true[1]), (x[0] - 1) * (x[1] + 2)])
+        J = np.array([[1.0, 0], [0, 10.0], [x[1] + 2, x[0] - 1]])
+        return (r, J) if jac else r
+
+    out = levenberg_marquardt(res, np.zeros(2), atol=1e-6, gtol=0, ftol=0, xtol=0)
+    assert out.status == "atol" and out.success
+    assert np.max(np.abs(out.residual)) <= 1e-6
+    full = levenberg_marquardt(res, np.zeros(2), gtol=0, ftol=0, xtol=0, max_iter=50)
+    assert full.nit > out.nit
+    with pytest.raises(InputError, match="atol"):
+        levenberg_marquardt(res, np.zeros(2), atol=-1.0)

@@ -50,7 +50,9 @@ offsets, lambda0=1e-4      4.5 it, 2.78 px    4.7 it, 2.19 px    7.0 it, 7.59 px
 =========================  =================  =================  =================
 
 (mean LM iterations per view, then ``field_error`` RMS of the resulting distortion; the last
-row moves corners by up to 26 px at sigma 0.5.) The zero set of eq. 12 is not a point (see
+row moves corners by up to 26 px at sigma 0.5. Re-measured with the CG solver, the default for
+the offsets rows: every entry unchanged, and ``linear_solver="banded"`` gives the same field
+errors to 4 digits.) The zero set of eq. 12 is not a point (see
 below), so each setting stops at a slightly different zero. Known limit: with 1 px noise (2 px
 at 70 deg tilt, the simulator's rule) a strongly foreshortened view can still wander to a far
 zero (tens of px, ``moved_rms`` shows it) in every setting tried.
@@ -58,22 +60,60 @@ zero (tens of px, ``moved_rms`` shows it) in every setting tried.
 Speed
 -----
 The Jacobian is a ``scipy.sparse`` CSR matrix whose index pattern is built once; each evaluation
-fills its values. The unknowns are ordered so that the normal matrix is *banded plus a thin
+fills its values. The LM's linear systems ``(J^T J + lambda D) dx = -g`` (2376 unknowns on a
+28x40 view: 2240 corner coordinates, 136 line parameters) are solved by preconditioned
+conjugate gradients (:class:`_BlockPCGSolver`, default for the offsets parametrisation). The
+preconditioner is exact on the 2x2 block of every corner and on the dense block of all line
+parameters. Measured on the normal matrices of ``simulate("hard", 0.5, rng=123)`` along the LM
+path: the corner block, scaled by its own 2x2 blocks, has eigenvalues in [0.73, 1.33] at every
+iteration (the point-to-line rows dominate it), and all of eq. 12's weak directions (~28 scaled
+eigenvalues below 1e-3, down to ``lambda``) live in the line parameters; CG reaches 1e-10 in
+5-25 iterations (~12 on average), each a sparse product with the normal matrix. The steps equal
+the direct ones to ~1e-9 relative, the corrected corners to < 1e-5 px on converging views (the
+same LM path, iteration for iteration). Also tried: Jacobi scaling alone (110 to > 600
+iterations) and an approximate Schur complement of the lines through the corners' 2x2 blocks
+(half the CG iterations, but its setup costs more than it saves, and it is not positive
+definite on the views that wander).
+
+When CG would need more than 50 iterations (it checks the rate after 16; this happens on the
+strongly nonlinear views that wander, below), the solve falls back to the direct solver,
+:class:`_BandedArrowSolver`, and so do the next 1, 2, 4 or 8 solves while CG keeps failing.
+The direct solver orders the unknowns so that the normal matrix is *banded plus a thin
 border*: corners line by line along the board's shorter lines (column by column on a 28x40
 board), each such line's two parameters in the middle of its corners, the parameters of the
-other family (the 28 row lines) last. :class:`_BandedArrowSolver` factors the banded block with
-LAPACK's banded Cholesky (``dpbtrf``; half-bandwidth ~3.5 lines of corners, 203 on 28x40,
-because a cross-ratio reaches 3 corners along a row) and eliminates the border by a dense Schur
-complement (one multi-right-hand-side banded triangular solve, ``dtbtrs``): ~15 ms CPU per
-factorisation of the 2376 unknowns of a 1120-corner view, against ~85 ms for SuperLU with a
-minimum-degree ordering (``lenscal.lm.solve_normal``), measured on a busy 2-core machine; one LM
-iteration is one factorisation plus ~10 ms of Jacobian and normal-matrix assembly. OpenBLAS's
-threads hurt badly on a loaded machine (3x more CPU time in our runs; not measured on an idle
-one): :func:`correct_points` therefore limits BLAS to one thread while it solves (through the
+other family (the 28 row lines) last. It factors the banded block with LAPACK's banded
+Cholesky (``dpbtrf``; half-bandwidth 203 on 28x40, because a cross-ratio reaches 3 corners
+along a row) and eliminates the border by a dense Schur complement; the border's triangular
+solve runs blockwise with level-3 BLAS (:func:`_band_upper_solve_t`; ``dtbtrs`` treats the 56
+right-hand sides one by one and took longer than the factorisation). Per solve, CPU, on an
+idle machine: ~5 ms ``dpbtrf`` + ~3 ms border (was ~7 ms with ``dtbtrs``) + ~1 ms scatter; CG
+~2 ms. The rest of an LM iteration is the normal matrix built by :mod:`lenscal.lm` (scipy
+``J^T J``, conversions and the damping: ~4 ms) and the Jacobian (~2 ms).
+
+Measured per view (``simulate("hard", sigma, rng=123)``, 15 views, one BLAS thread, CPU time
+on an idle machine, mean (max), ``python benchmarks/bench_correction.py``; "before" is the
+direct solver with ``dtbtrs`` for the border, as this module was):
+
+=====  =============  =============  =====================  ===================
+sigma  LM iterations  before         ``"banded"`` now       default (CG) now
+=====  =============  =============  =====================  ===================
+0      7.3            ~180 ms        128 (170) ms           74 (104) ms
+0.5    7.5            ~180 ms        133 (170) ms           74 (101) ms
+1.0    20.6           ~440 ms        348 (1639) ms          251 (1548) ms
+=====  =============  =============  =====================  ===================
+
+At sigma 1, 2 of the 15 views wander (59 and 100 LM iterations, ~0.7 and ~1.5 s, mostly
+direct solves: CG needs 30-200 iterations there); without them the mean is ~100 ms. Of the
+~10 ms of a CG iteration of the LM, ~4.4 ms is :mod:`lenscal.lm` forming ``J^T J`` and adding
+the damping; CG could run on ``J`` itself (``J^T (J p)``: 0.05 ms against 0.11 ms for the
+product with ``J^T J``, and the preconditioner's blocks from ``J`` in ~1 ms), ~4 ms an LM
+iteration, if the LM let a linear solver see ``J`` and ``lambda D`` instead of the assembled
+matrix. OpenBLAS's threads hurt badly on a loaded machine (3x more CPU time in our runs):
+:func:`correct_points` therefore limits BLAS to one thread while it solves (through the
 optional package ``threadpoolctl`` when installed; else set ``OPENBLAS_NUM_THREADS=1``).
-Reusing a factorisation as a conjugate-gradient preconditioner for the next iterations does not
-pay: the weak directions of eq. 12 change too much between LM iterations (CG stalls even when
-the matrix changes by 1e-6).
+Reusing a factorisation as a CG preconditioner for the next LM iterations does not pay: the
+damping changes 30-fold between iterations, and with it the weak directions (CG stalls even
+when the matrix changes by 1e-6).
 
 The known problem: eq. 12 does not determine the ideal image
 ------------------------------------------------------------
@@ -112,7 +152,7 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.linalg
 import scipy.sparse as sp
-from scipy.linalg import lapack
+from scipy.linalg import blas, lapack
 
 from .board import Board
 from .errors import InputError
@@ -120,9 +160,10 @@ from .invariants import check_corners, cross_ratio, fit_lines_hesse
 from .lm import levenberg_marquardt
 
 __all__ = ["CorrectionResult", "correct_points", "correction_problem", "CorrectionProblem",
-           "PARAMETRISATIONS"]
+           "PARAMETRISATIONS", "LINEAR_SOLVERS"]
 
 PARAMETRISATIONS = ("offsets", "points")
+LINEAR_SOLVERS = ("auto", "pcg", "banded")
 _MIN_SIN = 1e-2  # a corner whose two lines cross at less than ~0.6 deg is kept as a free point
 
 
@@ -137,7 +178,8 @@ class CorrectionResult:
     ``iterations`` from the LM, status ``"atol"`` when every residual fell below ``atol``.
     ``moved_rms`` = RMS distance (px) corrected vs input; ``line_rms`` / ``line_max`` = RMS / largest
     point-to-line distance (px) and ``cross_ratio_rms`` / ``cross_ratio_max`` of CR - CR_template
-    at the end; ``factorisations`` of the normal matrix; ``seconds`` wall time.
+    at the end; ``factorisations`` of the normal matrix by the direct solver (0 when CG did every
+    step) and ``cg_iterations`` of the conjugate-gradient solver; ``seconds`` wall time.
     """
 
     q_corrected: np.ndarray
@@ -159,6 +201,7 @@ class CorrectionResult:
     n_quadruples: int
     factorisations: int
     parametrisation: str
+    cg_iterations: int = 0
 
 
 @dataclass(frozen=True, eq=False)
@@ -166,7 +209,8 @@ class CorrectionProblem:
     """Eq. 12 for one view as a least-squares problem (built by :func:`correction_problem`).
 
     ``x0`` the start, ``residual(x, jac)`` the LM callback (``(r, J)`` with J scipy.sparse CSR),
-    ``solver`` the banded-arrow linear solver for its normal equations,
+    ``solver`` the linear solver for its normal equations (:class:`_BlockPCGSolver`, whose
+    ``direct`` is the :class:`_BandedArrowSolver`, or the latter alone),
     ``unpack(x) -> (q (N, 2), lines (L, 2) [theta, d])``. Residuals: ``n_dist`` point-to-line
     distances (px) first, then ``n_cr`` cross-ratio residuals.
     """
@@ -180,6 +224,40 @@ class CorrectionProblem:
     n_points: int
     n_lines: int
     parametrisation: str
+
+
+def _band_upper_solve_t(U, C):
+    """``U^-T C`` for ``U`` upper triangular banded (LAPACK band storage ``(kd+1, n)``, Fortran
+    order, as ``dpbtrf`` returns it) and a dense ``C`` (n, m), overwriting ``C``.
+
+    LAPACK's ``dtbtrs`` treats the columns of ``C`` one at a time (level-2 BLAS). Here the
+    substitution runs over blocks of ``kd`` unknowns with level-3 BLAS: in band storage
+    ``U[i, j]`` sits at flat position ``kd + i + kd*j``, so every ``kd x kd`` block of ``U`` is a
+    strided view with leading dimension ``kd`` (no copy). A diagonal block is upper triangular
+    (``dtrsm``), the block above it lower triangular (``dtrmm``); entries outside the band alias
+    other band entries and are never read. About 2-3x faster than ``dtbtrs`` for the border of a
+    28x40 view (kd ~ 200, 56 right-hand sides).
+    """
+    kd, n = U.shape[0] - 1, U.shape[1]
+    if kd < 32 or C.shape[1] < 8:  # small problems: the level-2 routine is as good
+        W, info = lapack.dtbtrs(U, C, uplo="U", trans="T", overwrite_b=1)
+        return W if info == 0 else np.full_like(C, np.nan)
+    flat = U.ravel(order="F")
+    W = np.asfortranarray(C)
+    step = flat.strides[0]
+    block = lambda r0, c0, nr, nc: np.lib.stride_tricks.as_strided(
+        flat[kd + r0 + kd * c0:], shape=(nr, nc), strides=(step, step * kd), writeable=False)
+    for i0 in range(0, n, kd):
+        b = min(kd, n - i0)
+        rhs = W[i0:i0 + b]
+        if i0:
+            up = block(i0 - kd, i0, kd, b)  # rows of the previous block, columns of this one
+            if b == kd:
+                rhs -= blas.dtrmm(1.0, up, W[i0 - kd:i0], side=0, lower=1, trans_a=1)
+            else:
+                rhs -= np.tril(up).T @ W[i0 - kd:i0]
+        W[i0:i0 + b] = blas.dtrsm(1.0, block(i0, i0, b, b), rhs, side=0, lower=0, trans_a=1)
+    return W
 
 
 class _BandedArrowFactor:
@@ -257,8 +335,8 @@ class _BandedArrowSolver:
         S_cho = None
         W = C
         if nbo:
-            W, info = lapack.dtbtrs(U, C, uplo="U", trans="T", overwrite_b=1)
-            if info != 0:
+            W = _band_upper_solve_t(U, C)
+            if not np.all(np.isfinite(W)):
                 return None
             try:
                 S_cho = scipy.linalg.cho_factor(E - W.T @ W, check_finite=False)
@@ -272,6 +350,150 @@ class _BandedArrowSolver:
             return None
         x = f.solve(np.asarray(b, float))
         return x if np.all(np.isfinite(x)) else None
+
+
+class _BlockPCGSolver:
+    """Linear solver for the LM: preconditioned conjugate gradients on ``A x = b``, with the
+    banded-arrow direct solver as the fallback.
+
+    Every unknown of eq. 12 comes in a pair (a corner's two coordinates or offsets, a line's
+    ``(theta, e)``), stored at an even index. The preconditioner is block diagonal: the exact
+    2x2 block of every corner pair and the dense block of *all* line parameters (Cholesky, ~136
+    on a 28x40 view). Measured on the normal matrices of eq. 12 (``simulate("hard", ...)``):
+    after block-Jacobi scaling the corner block has eigenvalues in ~[0.7, 1.4] (the point-to-line
+    rows dominate it), and the weak directions of eq. 12 (the ~28 tiny eigenvalues, down to the
+    damping ``lambda``) lie in the line parameters, where the preconditioner is exact; CG then
+    reaches a relative residual of ``rtol`` (1e-10 in the preconditioner's norm) in ~8-25
+    iterations, each one sparse product with ``A``, against one banded factorisation costing as
+    much as ~50 of them. The LM steps agree with the direct ones to ~1e-9 relative (the corrected
+    corners to < 1e-5 px). When CG would not converge within ``maxit`` iterations (judged from
+    its rate after ``maxit // 3``; strongly nonlinear views that wander, see the module
+    docstring), the call falls back to :class:`_BandedArrowSolver`, and so do the next 1, 2, 4
+    or 8 calls while CG keeps failing (reset by a success).
+
+    ``cg_iterations`` counts CG iterations, ``fallbacks`` the direct solves, ``factorisations``
+    the direct solver's factorisations.
+    """
+
+    def __init__(self, n, line_vars, direct, *, rtol=1e-10, maxit=50):
+        self.n = int(n)
+        self.line_vars = np.asarray(line_vars, dtype=np.intp)
+        self.direct = direct
+        self.rtol, self.maxit = float(rtol), int(maxit)
+        self.cg_iterations = 0
+        self.fallbacks = 0
+        self._skip = 0  # direct solves to do before trying CG again
+        self._backoff = 1
+        self._pattern = None
+        is_line = np.zeros(self.n // 2, bool)
+        is_line[self.line_vars // 2] = True
+        self._line_pair = is_line
+        # CG needs the pairs aligned at even indices (as correction_problem lays them out)
+        self._usable = self.n % 2 == 0 and self.line_vars.size > 0 and \
+            self.line_vars.size == 2 * np.unique(self.line_vars // 2).size
+
+    @property
+    def factorisations(self):
+        return self.direct.factorisations
+
+    def _plan(self, A):
+        n = self.n
+        col = np.repeat(np.arange(n, dtype=np.int64), np.diff(A.indptr))
+        row = A.indices.astype(np.int64)
+        key = col * n + row  # sorted: CSC with sorted indices
+
+        def pos(r, c):
+            k = c * n + r
+            i = np.minimum(np.searchsorted(key, k), key.size - 1)
+            return np.where(key[i] == k, i, key.size)  # absent -> the zero appended to the data
+
+        p = np.arange(0, n, 2, dtype=np.int64)
+        blocks = np.stack([pos(p, p), pos(p + 1, p), pos(p + 1, p + 1)])
+        nl = self.line_vars.size
+        loc = np.full(n, -1, dtype=np.int64)
+        loc[self.line_vars] = np.arange(nl)
+        ll = (loc[row] >= 0) & (loc[col] >= 0)
+        self._pattern = (A.indptr.copy(), A.indices.copy(), blocks, np.nonzero(ll)[0],
+                         loc[row[ll]] * nl + loc[col[ll]])
+
+    def __call__(self, A, b):
+        b = np.asarray(b, float)
+        if self._skip or not self._usable:
+            self._skip = max(self._skip - 1, 0)
+            return self._fallback(A, b)
+        A = A.tocsc() if sp.issparse(A) else sp.csc_matrix(A)
+        if not A.has_sorted_indices:
+            A = A.sorted_indices()
+        p = self._pattern
+        if p is None or not (np.array_equal(p[0], A.indptr) and np.array_equal(p[1], A.indices)):
+            self._plan(A)
+            p = self._pattern
+        _, _, blocks, ll_pos, ll_flat = p
+        data = np.append(A.data, 0.0)
+        a, c, e = data[blocks]
+        det = a * e - c * c
+        ok = self._line_pair | ((a > 0) & (det > 0))
+        nl = self.line_vars.size
+        E = np.zeros(nl * nl)
+        E[ll_flat] = data[ll_pos]
+        E_cho, info = lapack.dpotrf(E.reshape(nl, nl), lower=0, clean=0, overwrite_a=1)
+        if info != 0 or not ok.all():
+            return self._fallback(A, b)
+        det = np.where(self._line_pair, 1.0, det)
+        i00, i01, i11 = e / det, -c / det, a / det  # the 2x2 inverses (line pairs: overwritten)
+        lv = self.line_vars
+        z = np.empty(self.n)
+        z2 = z.reshape(-1, 2)
+
+        def precondition(r):  # returns the buffer z: use it before the next call
+            r2 = r.reshape(-1, 2)
+            np.multiply(i00, r2[:, 0], out=z2[:, 0])
+            z2[:, 0] += i01 * r2[:, 1]
+            np.multiply(i01, r2[:, 0], out=z2[:, 1])
+            z2[:, 1] += i11 * r2[:, 1]
+            z[lv] = lapack.dpotrs(E_cho, r[lv], lower=0)[0]
+            return z
+
+        At = A.T  # CSR view of the same (symmetric) data: a faster product than CSC
+        x = np.zeros(self.n)
+        r = b.copy()
+        d = precondition(r).copy()
+        rz = float(r @ d)
+        rz0 = rz
+        if not rz0 > 0:  # b = 0 (or an indefinite preconditioner: let the direct solver judge)
+            return x if rz0 == 0 and not b.any() else self._fallback(A, b)
+        stop = self.rtol * np.sqrt(rz0)
+        for it in range(1, self.maxit + 1):
+            if it == max(self.maxit // 3, 5):
+                ratio = rz / rz0
+                if not 0 < ratio < 1 or np.log(self.rtol) * it / (0.5 * np.log(ratio)) > self.maxit:
+                    break  # at the rate seen so far CG would not converge within maxit: go direct now
+            Ad = At @ d
+            dAd = float(d @ Ad)
+            if not dAd > 0:
+                break
+            alpha = rz / dAd
+            x += alpha * d
+            r -= alpha * Ad
+            zr = precondition(r)
+            rz_new = float(r @ zr)
+            if np.sqrt(abs(rz_new)) <= stop:
+                self.cg_iterations += it
+                self._backoff = 1
+                return x if np.all(np.isfinite(x)) else self._fallback(A, b)
+            d *= rz_new / rz
+            d += zr
+            rz = rz_new
+        self.cg_iterations += it
+        # a hard system for CG: the next ones (same region of eq. 12) likely too; retry CG after
+        # 1, 2, 4, 8 direct solves while it keeps failing
+        self._skip = self._backoff
+        self._backoff = min(2 * self._backoff, 8)
+        return self._fallback(A, b)
+
+    def _fallback(self, A, b):
+        self.fallbacks += 1
+        return self.direct(A, b)
 
 
 def _check_inputs(q_distorted, board):
@@ -291,12 +513,20 @@ def _csr_pattern(cols, mask):
     return indices, indptr
 
 
-def correction_problem(q_distorted, board: Board, *, parametrisation="offsets") -> CorrectionProblem:
+def correction_problem(q_distorted, board: Board, *, parametrisation="offsets",
+                       linear_solver="auto") -> CorrectionProblem:
     """Build eq. 12 for one view (see the module docstring): start, residual/Jacobian callback,
-    structured linear solver. Raises InputError on a bad shape, an all-NaN view or an unknown
-    ``parametrisation`` ("offsets" or "points")."""
+    structured linear solver (``linear_solver``: "pcg", block-preconditioned conjugate gradients
+    with the banded direct solver as fallback, :class:`_BlockPCGSolver`; "banded", the direct
+    solver alone, :class:`_BandedArrowSolver`; "auto" (default), "pcg" for the offsets
+    parametrisation and "banded" for the points one, where the corners couple to their lines
+    too strongly for the preconditioner and CG would only add its failed attempts). Raises
+    InputError on a bad shape, an all-NaN view or an unknown ``parametrisation`` ("offsets" or
+    "points") or ``linear_solver``."""
     if parametrisation not in PARAMETRISATIONS:
         raise InputError(f"`parametrisation` must be one of {', '.join(PARAMETRISATIONS)}, got {parametrisation!r}")
+    if not isinstance(linear_solver, str) or linear_solver not in LINEAR_SOLVERS:
+        raise InputError(f"`linear_solver` must be one of {', '.join(LINEAR_SOLVERS)}, got {linear_solver!r}")
     q, valid = _check_inputs(q_distorted, board)
     R, C = board.rows, board.cols
     L = R + C
@@ -486,7 +716,10 @@ def correction_problem(q_distorted, board: Board, *, parametrisation="offsets") 
         out[used, 1] = x[lv + 1] - np.cos(th) * cu[used] - np.sin(th) * cv[used]
         return qq, out
 
-    return CorrectionProblem(x0=x0, residual=residual, solver=_BandedArrowSolver(n, nb, kd), unpack=unpack,
+    solver = _BandedArrowSolver(n, nb, kd)
+    if linear_solver == "pcg" or (linear_solver == "auto" and parametrisation == "offsets"):
+        solver = _BlockPCGSolver(n, np.concatenate([lv, lv + 1]), solver)
+    return CorrectionProblem(x0=x0, residual=residual, solver=solver, unpack=unpack,
                              n_dist=Md, n_cr=Q, n_points=int(valid.sum()), n_lines=int(used.sum()),
                              parametrisation=parametrisation)
 
@@ -509,7 +742,7 @@ class _Converged(Exception):
 
 def correct_points(q_distorted, board: Board, *, max_iter=100, atol=1e-7, lambda0=1.0,
                    parametrisation="offsets", blas_threads=1, gtol=1e-10, ftol=1e-12,
-                   xtol=1e-12) -> CorrectionResult:
+                   xtol=1e-12, linear_solver="auto") -> CorrectionResult:
     """MLDC step 1, eq. 12: corners of one view -> corrected corners (see the module docstring).
 
     ``q_distorted`` (rows*cols, 2) detected pixels, row-major over ``board``, NaN = not detected.
@@ -517,7 +750,9 @@ def correct_points(q_distorted, board: Board, *, max_iter=100, atol=1e-7, lambda
     (px for the point-to-line distances; cross-ratios are dimensionless, and 1e-7 in a cross-ratio
     is a shift of a few 1e-6 px at 10 px spacing), else on the LM's own criteria (``max_iter``,
     ``gtol``, ``ftol``, ``xtol``); ``lambda0`` is the LM's initial damping, ``parametrisation``
-    "offsets" (default) or "points" (see the module docstring). ``blas_threads`` limits the BLAS
+    "offsets" (default) or "points" (see the module docstring), ``linear_solver`` "auto"
+    (default), "pcg" or "banded" (see :func:`correction_problem`; "pcg" and "banded" take the
+    same LM path, to ~1e-5 px, CG in about half the time). ``blas_threads`` limits the BLAS
     threads while solving (default 1: far faster on a busy machine, see the module docstring;
     ``None`` leaves them alone; needs the optional package ``threadpoolctl``, else ignored).
     Non-convergence is reported in the result (``success``, ``status``), not raised. Raises
@@ -530,7 +765,8 @@ def correct_points(q_distorted, board: Board, *, max_iter=100, atol=1e-7, lambda
         if isinstance(v, bool) or not isinstance(v, (int, float, np.integer, np.floating)) or not (
                 np.isfinite(v) and v >= 0):
             raise InputError(f"`{name}` must be a non-negative number, got {v!r}")
-    prob = correction_problem(q_distorted, board, parametrisation=parametrisation)
+    prob = correction_problem(q_distorted, board, parametrisation=parametrisation,
+                              linear_solver=linear_solver)
     q_in = np.asarray(q_distorted, dtype=float)
     r0 = prob.residual(prob.x0, False)
     initial_cost = 0.5 * float(r0 @ r0)
@@ -577,4 +813,5 @@ def correct_points(q_distorted, board: Board, *, max_iter=100, atol=1e-7, lambda
         iterations=n_iter, cost=cost, initial_cost=initial_cost,
         seconds=time.perf_counter() - t0, moved_rms=moved, line_rms=rms(rd), line_max=mx(rd),
         cross_ratio_rms=rms(rc), cross_ratio_max=mx(rc), n_points=prob.n_points, n_lines=prob.n_lines,
-        n_quadruples=prob.n_cr, factorisations=prob.solver.factorisations, parametrisation=parametrisation)
+        n_quadruples=prob.n_cr, factorisations=prob.solver.factorisations, parametrisation=parametrisation,
+        cg_iterations=getattr(prob.solver, "cg_iterations", 0))

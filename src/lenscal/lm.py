@@ -28,7 +28,7 @@ LOSSES = ("linear", "huber", "cauchy")
 class LMResult:
     """Outcome of :func:`levenberg_marquardt`.
 
-    ``cost`` = 0.5 * sum(rho(r^2)) at ``x``; ``status`` one of "gtol", "ftol", "xtol" (success),
+    ``cost`` = 0.5 * sum(rho(r^2)) at ``x``; ``status`` one of "gtol", "ftol", "xtol", "atol" (success),
     "max_iter", "singular", "stalled" (failure); ``normal_matrix`` = J^T W J at ``x``.
     """
 
@@ -182,11 +182,13 @@ def _check_int(v, name, lo):
 
 
 def levenberg_marquardt(residual, x0, *, loss="linear", f_scale=1.0, loss_group=1, max_iter=100,
-                        ftol=1e-12, xtol=1e-12, gtol=1e-10, lambda0=1e-4, linear_solver=None,
+                        ftol=1e-12, xtol=1e-12, gtol=1e-10, atol=0.0, lambda0=1e-4, linear_solver=None,
                         callback=None, trace=None) -> LMResult:
     """Minimise ``0.5 * sum(rho(r(x)^2))`` by Levenberg-Marquardt (see the module docstring).
 
     ``linear_solver(A, b) -> x or None`` replaces :func:`solve_normal` (e.g. a Schur complement).
+    ``atol`` > 0 stops (status "atol", success) once every residual is at most ``atol`` in absolute
+    value: an exact fit, where relative criteria would go on polishing a zero-residual problem.
     ``callback(x, cost, nit)`` is called after every accepted step; ``trace`` (a list) receives
     ``(iteration, cost, trial cost, lambda, gain ratio)`` for every trial step.
     """
@@ -194,7 +196,7 @@ def levenberg_marquardt(residual, x0, *, loss="linear", f_scale=1.0, loss_group=
         raise InputError(f"unknown loss {loss!r}; expected one of {', '.join(LOSSES)}")
     _check_number(f_scale, "f_scale", strictly_positive=True)
     _check_number(lambda0, "lambda0", strictly_positive=True)
-    for name, v in (("ftol", ftol), ("xtol", xtol), ("gtol", gtol)):
+    for name, v in (("ftol", ftol), ("xtol", xtol), ("gtol", gtol), ("atol", atol)):
         _check_number(v, name, strictly_positive=False)
     _check_int(max_iter, "max_iter", 0)
     _check_int(loss_group, "loss_group", 1)
@@ -222,6 +224,9 @@ def levenberg_marquardt(residual, x0, *, loss="linear", f_scale=1.0, loss_group=
     status, message = "max_iter", f"stopped after max_iter={max_iter} iterations"
     nit = 0
     for nit in range(1, max_iter + 1):
+        if atol > 0 and np.max(np.abs(r), initial=0.0) <= atol:
+            status, message, nit = "atol", f"every residual below atol={atol:g}", nit - 1
+            break
         gnorm = float(np.max(np.abs(g) / np.sqrt(D))) if g.size else 0.0
         if gnorm <= gtol * max(1.0, np.sqrt(2 * cost)):
             status, message, nit = "gtol", "gradient below gtol", nit - 1
@@ -284,6 +289,6 @@ def levenberg_marquardt(residual, x0, *, loss="linear", f_scale=1.0, loss_group=
                                                       "gradient is not small (wrong Jacobian or non-smooth cost?)")
                 break
     gnorm = float(np.max(np.abs(g) / np.sqrt(D))) if g.size else 0.0
-    success = status in ("gtol", "ftol", "xtol")
+    success = status in ("gtol", "ftol", "xtol", "atol")
     return LMResult(x=x, cost=cost, success=success, status=status, message=message, nit=nit,
                     nfev=nfev, residual=r, normal_matrix=A, gradient_norm=gnorm)

@@ -54,6 +54,8 @@ def refine_full(q_views, p_board, model: DistortionModel, K, rvecs, tvecs, *, im
     Jacobian at 1-2 px noise (tighter only spends rejected steps on round-off). The damping starts
     at 1e-6 (of the Moré scale): from Zhang's closed-form start the first Gauss-Newton steps are
     good (13.9 -> 10.2 LM iterations on average over 15 simulated data sets vs 1e-4, same optima).
+    Every residual below 1e-8 px is an exact fit (noise-free simulation) and stops it ("atol"):
+    there the parameters along the flat centre valley are as good as the data make them.
     """
     if model.closed_form != "undistort":
         exact = True
@@ -117,7 +119,7 @@ def refine_full(q_views, p_board, model: DistortionModel, K, rvecs, tvecs, *, im
     x0 = np.concatenate([[K[0, 0], K[1, 1], K[0, 2], K[1, 2]], from_theta(model.theta),
                          np.column_stack([rvecs, tvecs]).ravel()])
     res = levenberg_marquardt(residual, x0, loss=loss, f_scale=f_scale, loss_group=2, max_iter=max_iter,
-                              ftol=ftol, xtol=1e-10, gtol=1e-10, lambda0=1e-6)
+                              ftol=ftol, xtol=1e-10, gtol=1e-10, atol=1e-8, lambda0=1e-6)
     Kx, theta, poses = unpack(res.x)
     rr = res.residual[:2 * N].reshape(N, 2)
     diag = {"success": res.success, "status": res.status, "message": res.message, "iterations": res.nit,
