@@ -158,3 +158,69 @@ def test_signatures_and_option_validation(sim_soft):
                {"scale": -1}):
         with pytest.raises(InputError):
             nmldc(sim_soft.train, **kw)
+
+
+# --------------------------------------------------------------------------- NMLDC: exact Jacobian, solver
+def test_jacobian_derivatives_match_finite_differences():
+    from lenscal.baselines import _jacobian_derivatives
+    rng = np.random.default_rng(0)
+    for cfg in (dict(radial=2, tangential=True, prism=False), dict(radial=4, tangential=True, prism=True),
+                dict(radial=1, tangential=False, prism=False)):
+        m0 = PolynomialModel(None, centre=(320, 240), scale=(400, 380), **cfg)
+        P = len(m0.param_names)
+        m = m0.with_coeffs(rng.normal(0, 0.1, P))
+        q = rng.uniform(0, 640, (40, 2))
+        dJ = _jacobian_derivatives(m, q, np.arange(P + 2))
+        th = m.theta
+        for a in range(P + 2):
+            h = 1e-6 * max(1, abs(th[a]))
+            tp, tm = th.copy(), th.copy()
+            tp[a] += h
+            tm[a] -= h
+            fd = (m.with_theta(tp)._forward_dq(q)[1] - m.with_theta(tm)._forward_dq(q)[1]) / (2 * h)
+            assert np.allclose(fd, dJ[..., a], rtol=0, atol=1e-7 * max(1.0, np.abs(fd).max()))
+
+
+@pytest.mark.parametrize("normalise", ["observed", "extent", "none"])
+def test_nmldc_straightness_jacobian_is_exact(monkeypatch, normalise):
+    """The LM's Jacobian (line fits eliminated; the observed-image factor differentiated in
+    closed form) against central differences of its own residuals."""
+    import lenscal.baselines as B
+    sim = simulate("hard", 0.3, rng=1, n_train=4, n_test=1)
+    seen = {}
+    real = B._secant_lm
+
+    def spy(residual, x0, **kw):
+        seen["f"], seen["x"] = residual, np.array(x0, float)
+        return real(residual, x0, **kw)
+
+    monkeypatch.setattr(B, "_secant_lm", spy)
+    nmldc(sim.train, normalise=normalise)
+    f, x = seen["f"], seen["x"] + np.array([0.01, 0.005, 0.001, -0.001, 3.0, -2.0])
+    r, J = f(x, True)
+    for i in range(len(x)):
+        h = 1e-6 * max(1, abs(x[i]))
+        xp, xm = x.copy(), x.copy()
+        xp[i] += h
+        xm[i] -= h
+        fd = (f(xp, False) - f(xm, False)) / (2 * h)
+        assert np.linalg.norm(fd - J[:, i]) <= 1e-6 * np.linalg.norm(fd)
+
+
+def test_secant_lm_solves_a_large_residual_problem():
+    """The structured-secant LM reaches the minimum of a small nonlinear problem with large
+    residuals (where Gauss-Newton converges slowly), as scipy's least_squares does."""
+    from scipy.optimize import least_squares
+    from lenscal.baselines import _secant_lm
+    t = np.linspace(0, 4, 60)
+    y = 3.0 * np.exp(-0.7 * t) + np.random.default_rng(2).normal(0, 0.5, t.size)
+
+    def res(x, jac):
+        e = np.exp(-x[1] * t)
+        r = x[0] * e - y
+        return (r, np.column_stack([e, -x[0] * t * e])) if jac else r
+
+    out = _secant_lm(res, np.array([1.0, 0.1]), max_iter=100)
+    ref = least_squares(lambda x: res(x, False), [1.0, 0.1], xtol=1e-14, ftol=1e-14, gtol=1e-14)
+    assert out.success and np.allclose(out.x, ref.x, rtol=1e-6)
+    assert out.cost == pytest.approx(ref.cost, rel=1e-10)

@@ -330,3 +330,78 @@ def test_metric_options_and_missing_K(sim_soft_clean):
     assert "camera matrix" in one_line(e)
     with pytest.raises(InputError):
         test_error("not a calibration", sim_soft_clean.test)
+
+
+# --------------------------------------------------------------------------- vectorised poses
+def _opencv_calib(sim):
+    from lenscal.baselines import fccm
+    return fccm(sim.train)
+
+
+@pytest.mark.parametrize("kind", ["polynomial", "opencv"])
+def test_vectorised_poses_match_per_view_solvers(sim_soft_noisy, kind):
+    """The poses of all views at once (one LM with 6x6 blocks) are those of the per-view solvers:
+    PnP = lenscal.pinhole.solve_pnp (OpenCV's LM), refined = the per-view lenscal.lm refinement;
+    with some corners missing (NaN) too."""
+    from lenscal.evaluate import _refine_pose, _view_geometry
+    from lenscal.pinhole import solve_pnp
+    cal = perfect(sim_soft_noisy) if kind == "polynomial" else _opencv_calib(sim_soft_noisy)
+    corners = [v.corners.copy() for v in sim_soft_noisy.train.views]
+    corners[1][::7] = np.nan  # a view with missing corners
+    views = [View(v.name, c) for v, c in zip(sim_soft_noisy.train.views, corners)]
+    obs = Observations(sim_soft_noisy.train.image_size, sim_soft_noisy.train.board, views)
+    p3 = obs.board.object_points()
+    geo = _view_geometry(cal, obs)
+    for g, v in zip(geo, obs.views):
+        qi = cal.undistort(v.corners)
+        rv, tv = solve_pnp(qi, p3, cal.K)
+        # OpenCV's LM stops a little earlier (~1e-8 rad); ours is at least as good a minimum
+        assert np.allclose(g["pnp"][0], rv, atol=1e-7) and np.allclose(g["pnp"][1], tv, atol=1e-5)
+        ok = g["ok"]
+        cost = [np.sum((project(p3, cal.K, *pose) - qi)[ok] ** 2) for pose in (g["pnp"], (rv, tv))]
+        assert cost[0] <= cost[1] * (1 + 1e-12)
+        r2, t2, s2 = _refine_pose(cal.distortion, v.corners[ok], p3[ok], cal.K, rv, tv)
+        assert g["refine_success"] and s2
+        assert np.allclose(g["refined"][0], r2, atol=1e-8) and np.allclose(g["refined"][1], t2, atol=1e-6)
+        # the stored re-projections are D(K [R|t] p) at the refined pose
+        qd = cal.distort(project(p3, cal.K, *g["refined"]))
+        assert np.allclose(g["q_reproj"][ok], qd[ok], atol=1e-9)
+
+
+def test_pose_problem_gradient_is_exact(sim_soft_noisy):
+    """Analytic normal equations of the vectorised pose LM against central differences of its cost
+    along the local increment (rotation applied in the camera frame)."""
+    from lenscal.evaluate import _PoseProblem, _rotations
+    cal = perfect(sim_soft_noisy)
+    obs = sim_soft_noisy.train
+    p3 = obs.board.object_points()
+    q = np.stack([v.corners for v in obs.views])[:2]
+    prob = _PoseProblem(cal.distortion, cal.K, p3, q, np.all(np.isfinite(q), 2))
+    poses = [t for t in sim_soft_noisy.views if t["split"] == "train"][:2]
+    R = _rotations([p["rvec"] for p in poses])
+    t = np.array([p["tvec"] for p in poses], float) + [[1.0, -0.5, 2.0], [0.3, 0.2, -1.0]]
+    views = np.arange(2)
+    cost, A, g, *_ = prob.evaluate(views, R, t, None)
+    for i in range(6):
+        h = 1e-6
+        c = []
+        for sgn in (1, -1):
+            dx = np.zeros((2, 6))
+            dx[:, i] = sgn * h
+            dR = _rotations(dx[:, :3])
+            c.append(prob.evaluate(views, dR @ R, (dR @ t[:, :, None])[:, :, 0] + dx[:, 3:], None)[0])
+        fd = (c[0] - c[1]) / (2 * h)
+        assert np.allclose(fd, g[:, i], rtol=1e-5, atol=1e-6)
+    assert np.all(np.linalg.eigvalsh(A) > 0)
+
+
+def test_shared_geometry_gives_the_same_metrics(sim_soft_noisy):
+    """Metrics computed from one shared geometry (as the sweep does) equal the stand-alone ones."""
+    from lenscal.evaluate import _view_geometry
+    cal, obs = perfect(sim_soft_noisy), sim_soft_noisy.test
+    geo = _view_geometry(cal, obs)
+    assert test_error(cal, obs, _geometry=geo)["mean_px"] == pytest.approx(test_error(cal, obs)["mean_px"], rel=1e-12)
+    for mode in ("pnp", "paper", "aligned"):
+        truth = None if mode == "pnp" else sim_soft_noisy
+        a = nce(cal, obs, truth=truth, mode=mode, _geometry=geo)["mean"]
+        assert a == pytest.approx(nce(cal, obs, truth=truth, mode=mode)["mean"], rel=1e-12)

@@ -210,6 +210,16 @@ def line_distances(Q, w, G=None, *, normals=False):
     exact Jacobians ``dd`` (L, M, P) and ``ds`` (L, P) (the line fit moves with the points).
     Without ``G`` and with ``normals``, also the unit normals (L, 2) of the fitted lines.
     """
+    fit = _line_fit(Q, w, G)
+    if G is None:
+        return (fit["d"], fit["ext"], fit["normal"]) if normals else (fit["d"], fit["ext"])
+    return fit["d"], fit["ext"], fit["dd"], fit["dext"]
+
+
+def _line_fit(Q, w, G=None):
+    """:func:`line_distances` with everything it computes: ``d``, ``ext``, ``normal`` (L, 2),
+    ``direction`` (L, 2) and, with ``G`` (L, M, 2, P), ``dd``, ``dext`` and ``dphi`` (L, P), the
+    derivative of each line's direction angle (the normal is (-sin phi, cos phi))."""
     W = w.sum(1)
     m = (w[..., None] * Q).sum(1) / W[:, None]
     D = (Q - m[:, None, :]) * w[..., None]
@@ -223,20 +233,88 @@ def line_distances(Q, w, G=None, *, normals=False):
     d = (Dx * nx[:, None] + Dy * ny[:, None]) * w
     lam = 0.5 * (Sxx + Syy + rho)
     ext = np.sqrt(lam / W)
+    out = {"d": d, "ext": ext, "normal": np.column_stack([nx, ny]), "direction": np.column_stack([c, s_])}
     if G is None:
-        return (d, ext, np.column_stack([nx, ny])) if normals else (d, ext)
+        return out
     tau = Dx * c[:, None] + Dy * s_[:, None]  # along-line coordinate
-    wG = G * w[..., None, None]
-    gn = wG[..., 0, :] * nx[:, None, None] + wG[..., 1, :] * ny[:, None, None]  # n . dq/dtheta  (L, M, P)
-    rho2 = np.where(rho > 0, rho * rho, 1.0)
-    dphi_dq = np.stack([(a[:, None] * Dy - b[:, None] * Dx), (a[:, None] * Dx + b[:, None] * Dy)], -1) / rho2[:, None, None]
-    dphi = np.einsum("lmk,lmkp->lp", dphi_dq, wG)
+    G0 = G[..., 0, :] * w[..., None]  # (L, M, P)
+    G1 = G[..., 1, :] * w[..., None]
+    gn = G0 * nx[:, None, None] + G1 * ny[:, None, None]  # n . dq/dtheta
+
+    def contract(u, v):  # sum_m u (L, M) * G (L, M, P) -> (L, P)
+        return np.matmul(u[:, None, :], G0)[:, 0] + np.matmul(v[:, None, :], G1)[:, 0]
+
+    rho2 = np.where(rho > 0, rho * rho, 1.0)[:, None]
+    dphi = contract((a[:, None] * Dy - b[:, None] * Dx) / rho2, (a[:, None] * Dx + b[:, None] * Dy) / rho2)
     dd = (gn - gn.sum(1, keepdims=True) / W[:, None, None] - tau[..., None] * dphi[:, None, :]) * w[..., None]
     rr = np.where(rho > 0, rho, 1.0)[:, None]
-    dlam_dq = np.stack([Dx + (a[:, None] * Dx + b[:, None] * Dy) / rr, Dy + (b[:, None] * Dx - a[:, None] * Dy) / rr], -1)
-    dlam = np.einsum("lmk,lmkp->lp", dlam_dq, wG)
-    dext = dlam / (2 * ext[:, None] * W[:, None])
-    return d, ext, dd, dext
+    dlam = contract(Dx + (a[:, None] * Dx + b[:, None] * Dy) / rr, Dy + (b[:, None] * Dx - a[:, None] * Dy) / rr)
+    out.update(dd=dd, dext=dlam / (2 * ext[:, None] * W[:, None]), dphi=dphi)
+    return out
+
+
+def _jacobian_derivatives(model, q, free):
+    """d J_U / d theta (n, 2, 2, len(free)) at pixels ``q`` of a :class:`PolynomialModel`,
+    ``J_U = dU/dq`` (second derivatives of the model, in closed form).
+
+    With ``x = (q - c) / S`` and ``U = c + S (x - delta(x))``: ``J_U[i, j] = S_i/S_j (I - d delta_i/dx_j)``;
+    delta is linear in the coefficients (radial ``x sum k_i r^2i``, tangential, prism), so
+    ``dJ/dk`` is minus the basis' Jacobian, and ``dJ/dc_m = -(1/S_m) dJ/dx_m`` (J depends on
+    ``q - c`` only)."""
+    cfg = model.config
+    S = np.asarray(model.scale, float)
+    x = (np.asarray(q, float) - model.centre) / S
+    X, Y = x[:, 0], x[:, 1]
+    r2 = X * X + Y * Y
+    n = len(x)
+    k = model.coeffs
+    zero = np.zeros(n)
+    basis = []  # d(d delta/dx)/d coeff, each (n, 2, 2)
+    Hx, Hy = np.zeros((n, 2, 2)), np.zeros((n, 2, 2))  # d/dx_m of d delta/dx (summed over coefficients)
+    j = 0
+    if cfg["radial"]:
+        R1 = np.zeros(n)  # dR/d(r2)
+        R2 = np.zeros(n)  # d2R/d(r2)2
+        for i in range(1, cfg["radial"] + 1):
+            rp = r2 ** i
+            dp = i * r2 ** (i - 1)
+            basis.append(np.stack([np.stack([rp + 2 * dp * X * X, 2 * dp * X * Y], -1),
+                                   np.stack([2 * dp * X * Y, rp + 2 * dp * Y * Y], -1)], -2))
+            R1 += k[j] * dp
+            if i >= 2:
+                R2 += k[j] * i * (i - 1) * r2 ** (i - 2)
+            j += 1
+        # d/dx_m [R d_ij + 2 R' x_i x_j] = 2 R' x_m d_ij + 2 R' (d_im x_j + x_i d_jm) + 4 R'' x_i x_j x_m
+        for m, H in ((0, Hx), (1, Hy)):
+            xm = x[:, m]
+            for a in range(2):
+                for b in range(2):
+                    H[:, a, b] += (2 * R1 * xm * (a == b) + 2 * R1 * ((a == m) * x[:, b] + (b == m) * x[:, a])
+                                   + 4 * R2 * x[:, a] * x[:, b] * xm)
+    if cfg["tangential"]:
+        p1, p2 = k[j], k[j + 1]
+        basis.append(np.stack([np.stack([6 * X, 2 * Y], -1), np.stack([2 * Y, 2 * X], -1)], -2))
+        basis.append(np.stack([np.stack([2 * Y, 2 * X], -1), np.stack([2 * X, 6 * Y], -1)], -2))
+        Hx += np.array([[6 * p1, 2 * p2], [2 * p2, 2 * p1]])
+        Hy += np.array([[2 * p2, 2 * p1], [2 * p1, 6 * p2]])
+        j += 2
+    if cfg["prism"]:
+        s1, s2 = k[j], k[j + 1]
+        basis.append(np.stack([np.stack([2 * X, 2 * Y], -1), np.stack([zero, zero], -1)], -2))
+        basis.append(np.stack([np.stack([zero, zero], -1), np.stack([2 * X, 2 * Y], -1)], -2))
+        Hx += np.array([[2 * s1, 0.0], [2 * s2, 0.0]])
+        Hy += np.array([[0.0, 2 * s1], [0.0, 2 * s2]])
+        j += 2
+    ratio = (S[:, None] / S[None, :])[None]  # S_i / S_j
+    P = len(k)
+    out = np.empty((n, 2, 2, len(free)))
+    for a, i in enumerate(free):
+        if i < P:
+            np.multiply(basis[i], -ratio, out=out[..., a])
+        else:
+            m = i - P
+            np.multiply(Hx if m == 0 else Hy, ratio / S[m], out=out[..., a])
+    return out
 
 
 def _closed_form_k1_p1(q_views, board, template: PolynomialModel, rounds=3):
@@ -262,16 +340,22 @@ def _closed_form_k1_p1(q_views, board, template: PolynomialModel, rounds=3):
     trip = np.concatenate(trip)
     k = np.zeros(len(names))
     model = template
+    # the triples of every view, stacked (view by view, as separate systems would be)
+    parts = []
+    for q in q_views:
+        T = trip[np.all(np.isfinite(q[trip]).reshape(len(trip), -1), 1)]
+        if len(T):
+            parts.append(q[T])  # (n, 3, 2)
+    Q = np.concatenate(parts) if parts else np.zeros((0, 3, 2))
+    n_t = len(Q)
     for _ in range(rounds):
         rows, rhs = [], []
-        for q in q_views:
-            T = trip[np.all(np.isfinite(q[trip]).reshape(len(trip), -1), 1)]
-            if not len(T):
-                continue
-            qa, qb, qc = (q[T[:, i]] for i in range(3))
-            # undistorted points and d q'/d coeffs (px; exact, the model is linear in its coefficients)
-            (ua, Ja), (ub, Jb), (uc, Jc) = ((o[0], o[2]) for o in (model.forward(x, jacobians=True)
-                                                                  for x in (qa, qb, qc)))
+        if n_t:
+            # undistorted points and d q'/d coeffs (px; exact, the model is linear in its coefficients):
+            # one evaluation for the three corners of every triple
+            o = model.forward(Q.transpose(1, 0, 2).reshape(-1, 2), jacobians=True)
+            U, JJ = o[0].reshape(3, n_t, 2), o[2].reshape(3, n_t, 2, -1)
+            (ua, Ja), (ub, Jb), (uc, Jc) = ((U[i], JJ[i]) for i in range(3))
             d1, d2 = uc - ub, ua - ub
             norm = np.hypot(*d1.T) * np.hypot(*d2.T)
             cr = d1[:, 0] * d2[:, 1] - d1[:, 1] * d2[:, 0]
@@ -289,6 +373,113 @@ def _closed_form_k1_p1(q_views, board, template: PolynomialModel, rounds=3):
     return model
 
 
+def _secant_lm(residual, x0, *, max_iter=200, ftol=1e-12, xtol=1e-12, gtol=1e-10, lambda0=1e-4, rms_tol=0.0):
+    """Levenberg-Marquardt for a small, dense, large-residual least-squares problem
+    ``min 0.5 |r(x)|^2`` with a structured secant model of the Hessian (Dennis, Gay & Welsch 1981,
+    NL2SOL): ``H = J^T J + S``, where ``S`` ~ sum_i r_i d2r_i is updated from consecutive
+    Jacobians (``y# = (J_new - J)^T r_new``, sized by ``min(1, |s.y#| / |s.S.s|)``). Each
+    iteration takes the damped step of whichever model (Gauss-Newton or augmented) predicted the
+    last actual decrease better; damping, acceptance and stopping rules are those of
+    :func:`lenscal.lm.levenberg_marquardt`.
+
+    Why: on a flat valley with noise-level residuals (the plumb-line centre/tangential ambiguity)
+    J^T J misjudges the curvature by tens of percent, so Gauss-Newton crawls (gain ratio ~0.35 for
+    tens of iterations); the augmented model restores fast convergence to the same minimum.
+    ``rms_tol``: also stop (status "ftol") once the RMS residual is below it (noise-free data:
+    nothing left to fit). ``residual(x, jac)`` as for lenscal.lm. Returns a :class:`lenscal.lm.LMResult`.
+    """
+    from .lm import LMResult
+    x = np.array(x0, float)
+    r, J = residual(x, True)
+    if not np.all(np.isfinite(r)):
+        raise EstimationError("nmldc: straightness residuals are not finite at the closed-form start")
+    nfev = 1
+    cost = 0.5 * float(r @ r)
+    A, g = J.T @ J, J.T @ r
+    n = len(x)
+    S = np.zeros((n, n))
+    D = np.maximum(np.diag(A).copy(), 1e-12)
+    lam, nu = lambda0, 2.0
+    use_aug = False
+    status, message, nit = "max_iter", f"stopped after max_iter={max_iter} iterations", 0
+    for nit in range(1, max_iter + 1):
+        gnorm = float(np.max(np.abs(g) / np.sqrt(D)))
+        if gnorm <= gtol * max(1.0, np.sqrt(2 * cost)):
+            status, message, nit = "gtol", "gradient below gtol", nit - 1
+            break
+        if np.sqrt(2 * cost / len(r)) < rms_tol:
+            status, message, nit = "ftol", f"RMS residual below {rms_tol:g}", nit - 1
+            break
+        H = A + S if use_aug else A
+        try:
+            L = np.linalg.cholesky(H + lam * np.diag(D))
+            dx = -np.linalg.solve(L.T, np.linalg.solve(L, g))
+        except np.linalg.LinAlgError:  # the augmented model is not positive definite here
+            H = A
+            try:
+                dx = np.linalg.solve(A + lam * np.diag(D), -g)
+            except np.linalg.LinAlgError:
+                dx = None
+        if dx is None or not np.all(np.isfinite(dx)):
+            lam *= nu
+            nu *= 2
+            if lam > 1e16:
+                status, message = "singular", "normal equations singular even with heavy damping"
+                break
+            continue
+        x_new = x + dx
+        r_new = residual(x_new, False)
+        nfev += 1
+        cost_new = 0.5 * float(r_new @ r_new) if np.all(np.isfinite(r_new)) else np.inf
+        actual = cost - cost_new
+        pred_gn = -float(g @ dx + 0.5 * dx @ A @ dx)
+        pred_aug = -float(g @ dx + 0.5 * dx @ (A + S) @ dx)
+        predicted = pred_aug if H is not A else pred_gn
+        if np.isfinite(cost_new):  # the next step with the model that predicted this one better
+            use_aug = abs(pred_aug - actual) < abs(pred_gn - actual)
+        gain = actual / predicted if predicted > 0 else -1.0
+        if np.isfinite(cost_new) and cost_new < cost and gain > 0:
+            small_step = np.linalg.norm(dx) <= xtol * (np.linalg.norm(x) + xtol)
+            small_decrease = actual <= ftol * cost
+            r2, J2 = residual(x_new, True)
+            nfev += 1
+            g2 = J2.T @ r2
+            ysh = (J2 - J).T @ r2
+            y = g2 - g
+            sSs = float(dx @ S @ dx)
+            if sSs != 0:
+                S = S * min(1.0, abs(float(dx @ ysh)) / abs(sSs))
+            ys = float(y @ dx)
+            if ys > 0:
+                v = ysh - S @ dx
+                S = S + (np.outer(v, y) + np.outer(y, v)) / ys - float(v @ dx) * np.outer(y, y) / ys ** 2
+            x, r, J, cost, g = x_new, r2, J2, cost_new, g2
+            A = J.T @ J
+            D = np.maximum(D, np.diag(A))
+            lam *= max(1 / 30, 1 - (2 * gain - 1) ** 3)
+            nu = 2.0
+            if small_decrease:
+                status, message = "ftol", "relative cost decrease below ftol"
+                break
+            if small_step:
+                status, message = "xtol", "relative step below xtol"
+                break
+        else:
+            lam *= nu
+            nu *= 2
+            if lam > 1e16:
+                gn = float(np.max(np.abs(g) / np.sqrt(D)))
+                if np.linalg.norm(dx) <= xtol * (np.linalg.norm(x) + xtol) or cost == 0 \
+                        or gn <= 1e-6 * max(1.0, np.sqrt(2 * cost)):
+                    status, message = "xtol", "no further decrease possible (at a minimum to machine precision)"
+                else:
+                    status, message = "stalled", "no decrease possible even with heavy damping"
+                break
+    gnorm = float(np.max(np.abs(g) / np.sqrt(D)))
+    return LMResult(x=x, cost=cost, success=status in ("gtol", "ftol", "xtol"), status=status, message=message,
+                    nit=nit, nfev=nfev, residual=r, normal_matrix=A, gradient_norm=gnorm)
+
+
 @_validated
 def nmldc(obs: Observations, *, radial=2, tangential=True, fix_centre=False, scale="auto",
           normalise="observed", loss="linear", f_scale=1.0, max_iter=200) -> Calibration:
@@ -302,12 +493,15 @@ def nmldc(obs: Observations, *, radial=2, tangential=True, fix_centre=False, sca
        corners of a line, ``cross(c' - b', a' - b') = 0`` (a discrete zero-curvature condition:
        our reading of their "differential" linearisation), is linearised in the coefficients and
        solved by linear least squares over all lines of all views (3 re-linearisations).
-    2. LM (:mod:`lenscal.lm`) over the extended set k1 k2 p1 p2 and the centre (u0, v0) (the
+    2. LM over the extended set k1 k2 p1 p2 and the centre (u0, v0) (the
        centre unless ``fix_centre``, kept inside the image by a barrier that is zero inside)
        minimising the orthogonal distances of the undistorted corners to their own
        total-least-squares lines (every row and column with >= 3 corners, every view), with the
        exact Jacobian of the line fit (the lines are eliminated, variable projection style, as in
-       Devernay & Faugeras 2001, "Straight lines have to be straight").
+       Devernay & Faugeras 2001, "Straight lines have to be straight"). With the default linear
+       loss the LM carries a structured secant model of the Hessian (:func:`_secant_lm`,
+       NL2SOL-style), which the flat centre/tangential valley needs to converge in ~5-20
+       iterations instead of 10-45; robust losses use :func:`lenscal.lm.levenberg_marquardt`.
     3. Zhang (:func:`lenscal.pinhole.calibrate_pinhole`) on the undistorted corners for K; the
        coefficients are then re-expressed on the focal length, as ``hmldc`` does.
 
@@ -321,8 +515,9 @@ def nmldc(obs: Observations, *, radial=2, tangential=True, fix_centre=False, sca
     corner to its line by ``|J_U(q_i)^T n|``, the first-order (Sampson) distance of the observed
     corner to the preimage of the line. That cost is invariant to any affine map of the undistorted
     image (to first order, to any homography), so shrinking or squashing cannot lower it; its
-    scale is fixed by the observed pixels. (The factor's derivative is taken by central
-    differences; the rest of the Jacobian is exact.) ``normalise="extent"`` instead divides each
+    scale is fixed by the observed pixels. (The Jacobian is exact, the factor's included: it
+    moves with d2U/dq dtheta, in closed form for the polynomial, and with the line's normal.)
+    ``normalise="extent"`` instead divides each
     line's residuals by that line's RMS extent along its direction in the undistorted image (times
     the same in the observed image): invariant to isotropic scaling only; ``"none"`` is the raw
     pixel cost. On simulate("soft", 0.1), seeds 0-2: with "none" the centre runs to an image corner
@@ -395,54 +590,59 @@ def nmldc(obs: Observations, *, radial=2, tangential=True, fix_centre=False, sca
     sel = wts.ravel() > 0
     with_barrier = not fix_centre
 
-    def observed_factor(theta):
-        """1 / |J_U(q)^T n|: turns a distance to a line in the undistorted image into the
-        first-order distance, in the observed image, of the corner to that line's preimage."""
-        m = m0.with_theta(theta)
-        out, Jq, _ = m.forward(qs[used], jacobians=True)
-        qu = np.zeros_like(qs)
-        qu[used] = out
-        Jall = np.zeros((len(qs), 2, 2))
-        Jall[used] = Jq
-        _, _, nrm = line_distances(qu[idx], wts, normals=True)
-        g = np.einsum("lmkj,lk->lmj", Jall[idx], nrm)
-        return np.where(wts > 0, 1.0 / np.maximum(np.hypot(g[..., 0], g[..., 1]), 1e-12), 0.0)
+    pos = np.zeros(len(qs), int)
+    pos[used] = np.arange(len(used))
+    iu = pos[idx]  # line points -> rows of the used corners (any row where w = 0)
+    q_used = qs[used]
+    wpos = wts > 0
 
     def residual(x, jac):
         theta = theta0.copy()
         theta[free] = x
         m = m0.with_theta(theta)
-        qu = np.zeros_like(qs)
+        G = None
         if jac:
-            out, _, dth = m.forward(qs[used], jacobians=True)
-            G = np.zeros((len(qs), 2, P))
-            G[used] = dth
-            qu[used] = out
-            d, ext, dd, dext = line_distances(qu[idx], wts, G[idx][..., free])
+            out, Jq, dth = m.forward(q_used, jacobians=True)
+            G = dth[:, :, free][iu]
+        elif normalise == "observed":
+            out, Jq = m._forward_dq(q_used)
         else:
-            qu[used] = m.forward(qs[used])
-            d, ext = line_distances(qu[idx], wts)
+            out = m.forward(q_used)
+        fit = _line_fit(out[iu], wts, G)
+        d, ext = fit["d"], fit["ext"]
         if normalise == "extent":
             f = (ext0 / ext)[:, None]
             r = (d * f).ravel()[sel]
             if jac:
+                dd, dext = fit["dd"], fit["dext"]
                 Jr = ((dd - d[..., None] * (dext / ext[:, None])[:, None, :]) * f[..., None]).reshape(-1, free.size)[sel]
         elif normalise == "observed":
-            f = observed_factor(theta)
+            # f = 1 / |J_U(q)^T n|: a distance to a line in the undistorted image -> the first-order
+            # distance, in the observed image, of the corner to that line's preimage
+            Jl = Jq[iu]  # (L, M, 2, 2) at the observed corners
+            n = fit["normal"]
+            g = Jl[..., 0, :] * n[:, None, 0:1] + Jl[..., 1, :] * n[:, None, 1:2]  # (J^T n)_j = sum_k J_kj n_k
+            gn = np.hypot(g[..., 0], g[..., 1])
+            live = wpos & (gn > 1e-12)
+            f = np.where(wpos, 1.0 / np.maximum(gn, 1e-12), 0.0)
             r = (d * f).ravel()[sel]
-            if jac:  # the factor's derivative by central differences (it needs d2U/dq dtheta)
-                df = np.empty(f.shape + (free.size,))
-                for a, i in enumerate(free):
-                    h = 1e-6 * max(1.0, abs(theta[i]))
-                    tp, tm = theta.copy(), theta.copy()
-                    tp[i] += h
-                    tm[i] -= h
-                    df[..., a] = (observed_factor(tp) - observed_factor(tm)) / (2 * h)
-                Jr = (dd * f[..., None] + d[..., None] * df).reshape(-1, free.size)[sel]
+            if jac:  # exact: f moves with J_U (d2U/dq dtheta) and with the line's normal
+                # df = -(1/|g|^3) sum_j g_j dg_j, dg_j = sum_k dJ_kj n_k + J_kj dn_k
+                dJ = _jacobian_derivatives(m, q_used, free).reshape(-1, 4, free.size)[iu]  # (L, M, 4, F)
+                dn = -fit["direction"][:, :, None] * fit["dphi"][:, None, :]  # (L, 2, F)
+                s = np.zeros(dJ.shape[:2] + (free.size,))
+                for kk in range(2):
+                    for jj in range(2):
+                        s += (n[:, kk, None] * g[..., jj])[..., None] * dJ[:, :, 2 * kk + jj]
+                Jg = np.einsum("lmkj,lmj->lmk", Jl, g)
+                s += np.matmul(Jg, dn)
+                gs = np.where(live, gn, 1.0) ** 3
+                df = np.where(live[..., None], -s / gs[..., None], 0.0)
+                Jr = (fit["dd"] * f[..., None] + d[..., None] * df).reshape(-1, free.size)[sel]
         else:
             r = d.ravel()[sel]
             if jac:
-                Jr = dd.reshape(-1, free.size)[sel]
+                Jr = fit["dd"].reshape(-1, free.size)[sel]
         if with_barrier:
             rb, Jb = centre_barrier(theta[-2:], obs.image_size)
             r = np.concatenate([r, rb])
@@ -456,7 +656,15 @@ def nmldc(obs: Observations, *, radial=2, tangential=True, fix_centre=False, sca
             return np.full(r.shape, np.inf)
         return (r, Jr) if jac else r
 
-    res = levenberg_marquardt(residual, theta0[free], loss=loss, f_scale=f_scale, max_iter=max_iter)
+    if loss == "linear":
+        # the flat centre/tangential valley: a structured secant model of the Hessian instead of
+        # Gauss-Newton's crawl, little initial damping (the closed form starts close), and a
+        # relative cost decrease of 1e-9 to stop (the centre then sits well under a pixel from
+        # the minimum, whose statistical spread is tens of pixels), or an RMS residual of 1e-12 px
+        # (noise-free data: the lines are straight to rounding)
+        res = _secant_lm(residual, theta0[free], max_iter=max_iter, lambda0=1e-6, ftol=1e-9, rms_tol=1e-12)
+    else:
+        res = levenberg_marquardt(residual, theta0[free], loss=loss, f_scale=f_scale, max_iter=max_iter)
     theta = theta0.copy()
     theta[free] = res.x
     model = m0.with_theta(theta)

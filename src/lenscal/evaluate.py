@@ -314,28 +314,334 @@ def _refine_pose(model, q_obs, p3, K, rvec, tvec, max_iter=50):
     return res.x[:3].copy(), res.x[3:].copy(), bool(res.success)
 
 
+def _rotations(rvecs):
+    """Rotation matrices (V, 3, 3) of rotation vectors (V, 3) (Rodrigues, vectorised)."""
+    w = np.asarray(rvecs, float).reshape(-1, 3)
+    th = np.sqrt(np.sum(w * w, 1))
+    small = th < 1e-12
+    ths = np.where(small, 1.0, th)
+    k = w / ths[:, None]
+    s, c = np.sin(th), np.cos(th)
+    Kx = np.zeros((len(w), 3, 3))
+    Kx[:, 0, 1], Kx[:, 0, 2], Kx[:, 1, 2] = -k[:, 2], k[:, 1], -k[:, 0]
+    Kx[:, 1, 0], Kx[:, 2, 0], Kx[:, 2, 1] = k[:, 2], -k[:, 1], k[:, 0]
+    R = np.eye(3)[None] + s[:, None, None] * Kx + (1 - c)[:, None, None] * (Kx @ Kx)
+    if small.any():  # first order: I + [w]x
+        W = np.zeros((int(small.sum()), 3, 3))
+        ws = w[small]
+        W[:, 0, 1], W[:, 0, 2], W[:, 1, 2] = -ws[:, 2], ws[:, 1], -ws[:, 0]
+        W[:, 1, 0], W[:, 2, 0], W[:, 2, 1] = ws[:, 2], -ws[:, 1], ws[:, 0]
+        R[small] = np.eye(3)[None] + W
+    return R
+
+
+def _rvecs(R):
+    """Rotation vectors (V, 3) of rotation matrices (V, 3, 3) (cv2.Rodrigues per view)."""
+    import cv2
+    return np.array([cv2.Rodrigues(np.ascontiguousarray(r))[0].ravel() for r in R]).reshape(-1, 3)
+
+
+def _scatter(a, vi, pi, k, N):
+    """Values ``a`` (..., M) of the masked points (view ``vi``, point ``pi``) into (..., k*N), zeros elsewhere."""
+    out = np.zeros(a.shape[:-1] + (k, N))
+    out[..., vi, pi] = a
+    return out.reshape(a.shape[:-1] + (k * N,))
+
+
+class _PoseProblem:
+    """Distorted (or, ``model`` None, ideal) reprojection residuals of every view at once.
+
+    ``q_obs`` (V, N, 2) observed pixels, ``mask`` (V, N) the corners that count, ``p3`` (N, 3)
+    board points. :meth:`evaluate` takes poses ``R`` (V, 3, 3), ``t`` (V, 3) of a subset of views
+    and returns per view the cost 0.5 |r|^2, the 6x6 normal matrix and gradient of the local pose
+    increment (w, dt) acting in the camera frame (``p_cam' = exp([w]x) p_cam + dt``, i.e.
+    ``R' = exp([w]x) R``, ``t' = exp([w]x) t + dt``; analytic Jacobians), the
+    distorted re-projections and a per-view flag of points whose distortion could not be solved.
+    For a model closed form in the undistort direction, ``D = U^-1`` is solved per point by
+    Newton from ``q_start`` (the previous re-projection), to ``tol`` px at an orientation-
+    preserving root, as :func:`lenscal.distortion.invert`.
+    """
+
+    def __init__(self, model, K, p3, q_obs, mask, tol=1e-10, newton_iter=20):
+        self.model, self.K = model, np.asarray(K, float)
+        self.p3 = np.asarray(p3, float)
+        self.q_obs, self.mask = q_obs, mask
+        self.V, self.N = mask.shape
+        self.tol, self.newton_iter = tol, newton_iter
+        self.iterative = model is not None and model.closed_form == "undistort"
+
+    def evaluate(self, views, R, t, q_start, fj_start=None):
+        """``views`` (k,) view indices, ``R`` (k,3,3), ``t`` (k,3), ``q_start`` (k, N, 2) or None,
+        ``fj_start`` (k, N, 6) the model's value and d/dq at ``q_start`` when known (the ``fj``
+        this method returned with it). Returns cost, A, g, q, failed, fj."""
+        k, N = len(views), self.N
+        msk = self.mask[views]  # (k, N)
+        full = bool(msk.all())
+        sel = None if full else msk.ravel()
+
+        def pick(a):  # (k, N, ...) -> the masked points, view-major (M, ...)
+            a = a.reshape((k * N,) + a.shape[2:])
+            return a if full else a[sel]
+
+        # camera-frame points, one (N, 3) x (3, 3k) product for all views
+        pc = (self.p3 @ R.reshape(3 * k, 3).T).reshape(N, k, 3).transpose(1, 0, 2) + t[:, None, :]
+        pc = pick(pc)
+        X, Y, Z = pc[:, 0], pc[:, 1], pc[:, 2]
+        iz = 1.0 / Z
+        x, y = X * iz, Y * iz
+        fx, s, cx, fy, cy = self.K[0, 0], self.K[0, 1], self.K[0, 2], self.K[1, 1], self.K[1, 2]
+        qi = np.column_stack([fx * x + s * y + cx, fy * y + cy])
+        # local pose increment acting in the camera frame: d p_cam = w x p_cam + dt;
+        # d(x, y)/d p_cam = [[1/z, 0, -x/z], [0, 1/z, -y/z]]. Rows of Jx, Jy: d/d(w1 w2 w3 t1 t2 t3).
+        Ju, Jv = np.empty((6, len(x))), np.empty((6, len(x)))
+        np.multiply(x, y, out=Jv[1])
+        np.multiply(Jv[1], -fx, out=Ju[0])
+        np.multiply(x, x, out=Ju[1])
+        Ju[1] += 1.0
+        Ju[1] *= fx
+        np.multiply(y, -fx, out=Ju[2])
+        np.multiply(iz, fx, out=Ju[3])
+        Ju[4] = 0.0
+        np.multiply(x, iz, out=Ju[5])
+        Ju[5] *= -fx
+        np.multiply(y, y, out=Jv[0])
+        Jv[0] += 1.0
+        Jv[0] *= -fy
+        Jv[1] *= fy
+        np.multiply(x, fy, out=Jv[2])
+        Jv[3] = 0.0
+        np.multiply(iz, fy, out=Jv[4])
+        np.multiply(y, iz, out=Jv[5])
+        Jv[5] *= -fy
+        if s:  # skew: u = fx x + s y + cx
+            Ju += (s / fy) * Jv
+        bad = ~(Z > 0)
+        if self.model is None:
+            qd = qi
+            Ja, Jb = Ju, Jv
+        else:
+            if not self.iterative:
+                qd, Dq = self.model._forward_dq(qi)
+            else:
+                qd, Dq, fj = self._solve(qi, pick(q_start) if q_start is not None else None,
+                                         pick(fj_start) if fj_start is not None else None, bad)
+            Ja = Dq[:, 0, 0] * Ju + Dq[:, 0, 1] * Jv
+            Jb = Dq[:, 1, 0] * Ju + Dq[:, 1, 1] * Jv
+        qo = pick(self.q_obs[views])
+        ru, rv = qd[:, 0] - qo[:, 0], qd[:, 1] - qo[:, 1]
+        bad |= ~(np.isfinite(ru) & np.isfinite(rv) & np.isfinite(Ja).all(0) & np.isfinite(Jb).all(0))
+        if bad.any():
+            vid = pick(np.broadcast_to(np.arange(k)[:, None], (k, N)))
+            failed = np.bincount(vid[bad], minlength=k) > 0
+            ru, rv = np.where(bad, 0.0, ru), np.where(bad, 0.0, rv)
+            Ja, Jb = np.where(bad, 0.0, Ja), np.where(bad, 0.0, Jb)
+        else:
+            failed = np.zeros(k, bool)
+        if not full:  # zero rows for the points that do not count
+            vi, pi = np.nonzero(msk)
+            Ja, Jb, ru, rv = (_scatter(a, vi, pi, k, N) for a in (Ja, Jb, ru, rv))
+        a, b = Ja.reshape(6, k, N).transpose(1, 0, 2), Jb.reshape(6, k, N).transpose(1, 0, 2)  # (k, 6, N)
+        A = np.matmul(a, a.transpose(0, 2, 1)) + np.matmul(b, b.transpose(0, 2, 1))
+        ru, rv = ru.reshape(k, N), rv.reshape(k, N)
+        g = np.matmul(a, ru[:, :, None])[:, :, 0] + np.matmul(b, rv[:, :, None])[:, :, 0]
+        cost = 0.5 * (np.einsum("kn,kn->k", ru, ru) + np.einsum("kn,kn->k", rv, rv))
+        if full:
+            qfull = qd.reshape(k, N, 2)
+            fjfull = fj.reshape(k, N, 6) if self.iterative else None
+        else:
+            qfull = np.full((k * N, 2), np.nan)
+            qfull[sel] = qd
+            qfull = qfull.reshape(k, N, 2)
+            fjfull = None
+            if self.iterative:
+                fjfull = np.full((k * N, 6), np.nan)
+                fjfull[sel] = fj
+                fjfull = fjfull.reshape(k, N, 6)
+        return cost, A, g, qfull, failed, fjfull
+
+    def _solve(self, qi, qd, fj, bad):
+        """Distorted pixels ``D(qi) = U^-1(qi)`` by Newton from ``qd`` (or qi), and ``dD/dqi``;
+        points that do not converge go to the shared damped solver from the same start.
+        ``fj`` (M, 6): U and dU/dq at ``qd`` when known (saves one evaluation); returned for the
+        solution."""
+        from .distortion import inv2x2
+        if qd is None:
+            qd = qi.copy()
+        else:
+            qd = qd.copy()
+            start_bad = ~np.all(np.isfinite(qd), 1)
+            qd[start_bad] = qi[start_bad]
+        qd0 = qd.copy()
+        for it in range(self.newton_iter + 1):
+            if it == 0 and fj is not None and np.isfinite(fj).all():
+                f, Jf = fj[:, :2], fj[:, 2:].reshape(-1, 2, 2)
+            else:
+                f, Jf = self.model._forward_dq(qd)
+            eu, ev = qi[:, 0] - f[:, 0], qi[:, 1] - f[:, 1]
+            conv = np.hypot(eu, ev) < self.tol
+            if conv.all() or it == self.newton_iter:
+                break
+            det = Jf[:, 0, 0] * Jf[:, 1, 1] - Jf[:, 0, 1] * Jf[:, 1, 0]
+            su = (Jf[:, 1, 1] * eu - Jf[:, 0, 1] * ev) / det
+            sv = (Jf[:, 0, 0] * ev - Jf[:, 1, 0] * eu) / det
+            fin = np.isfinite(su) & np.isfinite(sv)
+            qd[:, 0] += np.where(fin, su, 0.0)
+            qd[:, 1] += np.where(fin, sv, 0.0)
+        det = Jf[:, 0, 0] * Jf[:, 1, 1] - Jf[:, 0, 1] * Jf[:, 1, 0]
+        nc = np.flatnonzero(~(conv & (det > 0) & (Jf[:, 0, 0] + Jf[:, 1, 1] > 0)) & np.all(np.isfinite(qi), 1))
+        if nc.size:  # the shared damped solver decides, from the same start (it is per point)
+            res = self.model.inverse_info(qi[nc], q0=qd0[nc])
+            qd[nc] = res.q
+            good = nc[res.converged]
+            f, Jf = f.copy(), Jf.copy()
+            f[nc], Jf[nc] = np.nan, np.nan
+            if good.size:
+                f[good], Jf[good] = self.model._forward_dq(qd[good])
+            bad[nc[~res.converged]] = True
+        return qd, inv2x2(Jf), np.concatenate([f, Jf.reshape(-1, 4)], 1)
+
+
+def _refine_poses(model, K, p3, q_obs, mask, rvecs, tvecs, *, max_iter=50, ftol=1e-12, xtol=1e-12,
+                  gtol=1e-10):
+    """Poses of all views at once minimising each view's reprojection error
+    ``sum |D(K [R|t] p) - q_obs|^2`` over its ``mask``-ed corners (``model`` None: the ideal error
+    ``sum |K [R|t] p - q_obs|^2``, i.e. PnP refinement), by one vectorised Levenberg-Marquardt
+    with a 6x6 block per view (the same damping and acceptance rule as :mod:`lenscal.lm`), each view
+    stopping on its own. Returns ``rvecs`` (V, 3), ``tvecs`` (V, 3), ``success`` (V,),
+    ``failed`` (V,: the distortion could not be solved at some re-projected corner; the pose is
+    the start) and the re-projections ``q`` (V, N, 2) at the final poses (NaN off-mask)."""
+    prob = _PoseProblem(model, K, p3, q_obs, mask)
+    V = len(rvecs)
+    R = _rotations(rvecs)
+    t = np.array(tvecs, float).reshape(V, 3)
+    allv = np.arange(V)
+    start = q_obs if prob.iterative else None
+    cost, A, g, q, failed, fj = prob.evaluate(allv, R, t, start)
+    success = np.zeros(V, bool)
+    active = ~failed
+    D = np.maximum(np.diagonal(A, axis1=1, axis2=2), 1e-12).copy()
+    lam = np.full(V, 1e-4)
+    nu = np.full(V, 2.0)
+    eye = np.eye(6)[None]
+    for _ in range(max_iter):
+        # gradient test
+        gn = np.max(np.abs(g) / np.sqrt(D), 1)
+        done = active & (gn <= gtol * np.maximum(1.0, np.sqrt(2 * cost)))
+        success |= done
+        active &= ~done
+        idx = np.flatnonzero(active)
+        if not idx.size:
+            break
+        M = A[idx] + (lam[idx, None] * D[idx])[:, :, None] * eye
+        try:
+            dx = np.linalg.solve(M, -g[idx][:, :, None])[:, :, 0]
+        except np.linalg.LinAlgError:
+            dx = np.stack([np.linalg.lstsq(m, -b, rcond=None)[0] for m, b in zip(M, g[idx])])
+        # the damped Gauss-Newton model predicts no decrease worth a step: converged
+        predicted = 0.5 * np.einsum("ki,ki->k", dx, lam[idx, None] * D[idx] * dx - g[idx])
+        flat = predicted <= ftol * cost[idx]
+        if flat.any():
+            success[idx[flat]] = True
+            active[idx[flat]] = False
+            idx, dx, predicted = idx[~flat], dx[~flat], predicted[~flat]
+            if not idx.size:
+                break
+        dR = _rotations(dx[:, :3])  # the increment acts in the camera frame: pc' = dR pc + dt
+        Rn = np.matmul(dR, R[idx])
+        tn = np.matmul(dR, t[idx][:, :, None])[:, :, 0] + dx[:, 3:]
+        cn, An, gn_, qn, fn, fjn = prob.evaluate(idx, Rn, tn, q[idx] if prob.iterative else None,
+                                                 fj[idx] if fj is not None else None)
+        cn = np.where(fn | ~np.isfinite(cn), np.inf, cn)
+        gain = np.where(predicted > 0, (cost[idx] - cn) / np.where(predicted > 0, predicted, 1.0), -1.0)
+        acc = np.isfinite(cn) & (cn < cost[idx]) & (gain > 0)
+        xnorm = np.linalg.norm(np.concatenate([_rvecs(R[idx]), t[idx]], 1), axis=1)
+        small_step = np.linalg.norm(dx, axis=1) <= xtol * (xnorm + xtol)
+        small_dec = (cost[idx] - cn) <= ftol * cost[idx]
+        a = idx[acc]
+        R[a], t[a], q[a] = Rn[acc], tn[acc], qn[acc]
+        if fj is not None:
+            fj[a] = fjn[acc]
+        cost[a], A[a], g[a] = cn[acc], An[acc], gn_[acc]
+        D[a] = np.maximum(D[a], np.diagonal(An[acc], axis1=1, axis2=2))
+        lam[a] *= np.maximum(1 / 30, 1 - (2 * gain[acc] - 1) ** 3)
+        nu[a] = 2.0
+        fin = a[(small_step | small_dec)[acc]]
+        success[fin] = True
+        active[fin] = False
+        rj = idx[~acc]
+        lam[rj] *= nu[rj]
+        nu[rj] *= 2
+        # no downhill step even with heavy damping: at a minimum to machine precision when the step
+        # or the gradient is negligible, else stalled (not converged)
+        heavy = rj[lam[rj] > 1e16]
+        if heavy.size:
+            gh = np.max(np.abs(g[heavy]) / np.sqrt(D[heavy]), 1)
+            ok = (small_step[~acc][lam[rj] > 1e16]) | (cost[heavy] == 0) | \
+                (gh <= 1e-6 * np.maximum(1.0, np.sqrt(2 * cost[heavy])))
+            success[heavy[ok]] = True
+            active[heavy] = False
+    return _rvecs(R), t, success, failed, q
+
+
+def _project_views(p3, K, rvecs, tvecs):
+    """Ideal pixels (V, N, 2) of the board points ``p3`` (N, 3) in every view's pose (vectorised
+    :func:`lenscal.pinhole.project`)."""
+    R = _rotations(rvecs)
+    pc = np.matmul(np.asarray(p3, float)[None], np.swapaxes(R, 1, 2)) + np.asarray(tvecs, float).reshape(-1, 1, 3)
+    K = np.asarray(K, float)
+    return (pc[..., :2] / pc[..., 2:3]) @ K[:2, :2].T + K[:2, 2]
+
+
 def _view_geometry(calib, obs, *, refine=True):
     """Per view: observed corners, ideal (undistorted) corners, the PnP pose on the ideal corners
-    and (``refine``) the pose refined on the distorted reprojection error."""
+    and (``refine``) the pose refined on the distorted reprojection error.
+
+    Computed for all views at once: one undistortion of every corner; PnP as
+    :func:`lenscal.pinhole.solve_pnp` (IPPE, then the ideal reprojection error minimised, here by
+    the vectorised :func:`_refine_poses`; a view where IPPE fails goes through ``solve_pnp``
+    itself); the refinement on the distorted error by :func:`_refine_poses` too (a view whose
+    distortion cannot be solved at the re-projections of its PnP pose keeps that pose, unrefined,
+    with ``refine_success`` False, as the per-view LM :func:`_refine_pose` does). Share the result
+    between metrics (their ``_geometry=``).
+    """
+    import cv2
     K = _need_K(calib, "this metric")
     p3 = obs.board.object_points()
+    views = list(obs.views)
+    if not views:
+        return []
+    V, N = len(views), len(p3)
+    q = np.stack([np.asarray(v.corners, float) for v in views])
+    qi = calib.undistort(q.reshape(-1, 2)).reshape(V, N, 2)
+    ok = np.all(np.isfinite(qi), 2)
+    r0, t0, exact = np.zeros((V, 3)), np.zeros((V, 3)), np.zeros(V, bool)
+    for j, v in enumerate(views):
+        n_ok = int(ok[j].sum())
+        if n_ok < 4:
+            raise EstimationError(f"view {v.name!r}: only {n_ok} corners could be undistorted; PnP needs 4")
+        good, rv, tv = cv2.solvePnP(p3[ok[j]], qi[j][ok[j]], K, None, flags=cv2.SOLVEPNP_IPPE)
+        if not good:
+            try:
+                rv, tv = solve_pnp(qi[j], p3, K)
+            except EstimationError as e:
+                raise EstimationError(f"view {v.name!r}: {e}") from None
+            exact[j] = True
+        r0[j], t0[j] = np.ravel(rv), np.ravel(tv)
+    rp, tp, _, bad, _ = _refine_poses(None, K, p3, qi, ok, r0, t0)
+    for j in np.flatnonzero(bad & ~exact):  # a board point behind the camera: OpenCV's own refinement
+        rp[j], tp[j] = solve_pnp(qi[j], p3, K)
+    rp[exact], tp[exact] = r0[exact], t0[exact]
+    if refine:
+        rr, tr, success, failed, qd = _refine_poses(calib.distortion, K, p3, q, ok, rp, tp)
     out = []
-    for v in obs.views:
-        q = v.corners
-        qi = calib.undistort(q)
-        ok = np.all(np.isfinite(qi), 1)
-        if ok.sum() < 4:
-            raise EstimationError(f"view {v.name!r}: only {int(ok.sum())} corners could be undistorted; "
-                                  f"PnP needs 4")
-        try:
-            rv, tv = solve_pnp(qi, p3, K)
-        except EstimationError as e:
-            raise EstimationError(f"view {v.name!r}: {e}") from None
-        g = {"name": v.name, "q": q, "q_ideal": qi, "ok": ok, "pnp": (np.ravel(rv), np.ravel(tv)),
-             "refined": None, "refine_success": None}
+    for j, v in enumerate(views):
+        g = {"name": v.name, "q": q[j], "q_ideal": qi[j], "ok": ok[j], "pnp": (rp[j].copy(), tp[j].copy()),
+             "refined": None, "refine_success": None, "q_reproj": None}
         if refine:
-            r2, t2, success = _refine_pose(calib.distortion, q[ok], p3[ok], K, rv, tv)
-            g["refined"], g["refine_success"] = (r2, t2), success
+            if failed[j]:  # as the per-view LM: the PnP pose, not refined
+                g["refined"], g["refine_success"] = (rp[j].copy(), tp[j].copy()), False
+            else:
+                g["refined"], g["refine_success"], g["q_reproj"] = (rr[j].copy(), tr[j].copy()), bool(success[j]), qd[j]
         out.append(g)
     return out
 
@@ -370,9 +676,21 @@ def test_error(calib: Calibration, obs: Observations, *, refine_pose=True, _geom
     geo = _geometry if _geometry is not None else _view_geometry(calib, obs, refine=refine_pose)
     p3 = obs.board.object_points()
     all_d, views, failed = [], {}, 0
-    for g in geo:
-        rv, tv = g["refined"] if (refine_pose and g["refined"] is not None) else g["pnp"]
-        qr = calib.distort(project(p3, K, rv, tv))
+    if not geo:
+        qrs = []
+    else:
+        use = [(refine_pose and g["refined"] is not None) for g in geo]
+        poses = [g["refined"] if u else g["pnp"] for g, u in zip(geo, use)]
+        # the refinement's re-projections at its final poses are D(K [R|t] p) already (converged to
+        # the solver's tolerance); every other point in one solve for all views
+        shape = (len(geo), len(p3), 2)
+        qrs = np.stack([g["q_reproj"] if (u and g.get("q_reproj") is not None) else np.full(shape[1:], np.nan)
+                        for g, u in zip(geo, use)])
+        need = ~np.all(np.isfinite(qrs), 2)
+        if need.any():
+            qi = _project_views(p3, K, [p[0] for p in poses], [p[1] for p in poses])
+            qrs[need] = calib.distort(qi[need])
+    for g, qr, (rv, tv) in zip(geo, qrs, poses if geo else []):
         valid = np.all(np.isfinite(g["q"]), 1)
         ok = valid & np.all(np.isfinite(qr), 1) & g["ok"]
         failed += int((valid & ~ok).sum())
@@ -465,9 +783,14 @@ def nce(calib: Calibration, obs: Observations, *, truth=None, mode=None, _geomet
             rv, tv = g["pnp"]
             per_view.append((g["name"], g["q_ideal"], _camera_points(p3, rv, tv)))
     else:
-        for v in obs.views:
+        if _geometry is not None:  # the same undistorted corners, already computed
+            ideal = [g["q_ideal"] for g in _geometry]
+        else:
+            q = [np.asarray(v.corners, float) for v in obs.views]
+            ideal = np.split(calib.undistort(np.concatenate(q)), np.cumsum([len(x) for x in q])[:-1]) if q else []
+        for v, qi in zip(obs.views, ideal):
             rv, tv = t["poses"][v.name]
-            per_view.append((v.name, calib.undistort(v.corners), _camera_points(p3, rv, tv)))
+            per_view.append((v.name, qi, _camera_points(p3, rv, tv)))
 
     A = None
     if mode == "aligned":
@@ -642,8 +965,8 @@ def evaluate(calib: Calibration, obs: Observations, *, truth=None, train=None, r
     except ImportError:
         out["straightness"] = out["cross_ratio"] = None
     if t is not None:
-        out["nce_truth"] = nce(calib, obs, truth=t, mode="aligned")
-        out["nce_paper"] = nce(calib, obs, truth=t, mode="paper")
+        out["nce_truth"] = nce(calib, obs, truth=t, mode="aligned", _geometry=geo)
+        out["nce_paper"] = nce(calib, obs, truth=t, mode="paper", _geometry=geo)
         out["field"] = field_errors(calib, t, train=train)
         out["parameters"] = parameter_errors(calib, t["distortion"], truth_K=t["K"])
     return _jsonable(out)

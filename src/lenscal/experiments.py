@@ -331,8 +331,32 @@ def _params_row(calib, truth_model=None, truth_K=None) -> dict:
 
 
 def _sim_metrics(calib, train, train_truth, test, test_truth) -> tuple[dict, list]:
-    from .evaluate import field_errors, nce, test_error
+    from .evaluate import _view_geometry, check_compatible, field_errors, nce, test_error
     m, errs = {}, []
+
+    def geometry(cal, obs):
+        """The per-view geometry (undistorted corners, PnP and refined poses) of one side, computed
+        once and shared by the NCE modes and e_d (the same numbers as computing it in each); a
+        failure is re-raised by each metric that needs it."""
+        key = id(obs)
+        if key not in cache:
+            try:
+                check_compatible(cal, obs)
+                cache[key] = (_view_geometry(cal, obs, refine=True), None)
+            except Exception as e:  # noqa: BLE001 - re-raised by the metrics below
+                cache[key] = (None, e)
+        geo, exc = cache[key]
+        if exc is not None:
+            raise exc
+        return geo
+
+    def shared(cal, obs):
+        try:
+            return geometry(cal, obs)
+        except Exception:  # noqa: BLE001 - the metric computes what it needs itself
+            return None
+
+    cache = {}
 
     def attempt(key, fn):
         try:
@@ -347,9 +371,11 @@ def _sim_metrics(calib, train, train_truth, test, test_truth) -> tuple[dict, lis
         if obs is None:
             continue
         for mode in NCE_MODES:
-            r = attempt(f"nce_{mode}_{side}", lambda: nce(cal, obs, truth=None if mode == "pnp" else tt, mode=mode))
+            r = attempt(f"nce_{mode}_{side}", lambda: nce(
+                cal, obs, truth=None if mode == "pnp" else tt, mode=mode,
+                _geometry=geometry(cal, obs) if mode == "pnp" else shared(cal, obs)))
             m[f"nce_{mode}_{side}"] = r["mean"] if r else None
-        r = attempt(f"ed_{side}", lambda: test_error(cal, obs))
+        r = attempt(f"ed_{side}", lambda: test_error(cal, obs, _geometry=geometry(cal, obs)))
         m[f"ed_{side}_px"] = r["mean_px"] if r else None
     r = attempt("field", lambda: field_errors(test_calib, test_truth, train=train))
     if r:
