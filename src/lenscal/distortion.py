@@ -86,7 +86,8 @@ def invert(forward, target, q0=None, *, tol=1e-10, max_iter=60) -> InverseResult
     """Solve ``forward(q) = target`` per point by damped Newton.
 
     ``forward(q)`` returns ``(value (N,2), d_value_dq (N,2,2))``. Each point takes the full Newton
-    step when it lowers its residual, else the step is halved (up to 30 times); a point whose
+    step when it lowers its residual, else the step is quartered (up to 15 times, down to 2^-30 of
+    the Newton step; each try is one evaluation on the points that need it); a point whose
     residual cannot be lowered is given up. A point converges when its residual is below ``tol``
     pixels at a root where ``forward`` preserves orientation (det and trace of its Jacobian > 0; a
     root beyond a fold of a distortion model is spurious); the others are reported (``converged``
@@ -123,11 +124,11 @@ def invert(forward, target, q0=None, *, tol=1e-10, max_iter=60) -> InverseResult
             rc = fc - t[idx]
             ec = np.hypot(rc[:, 0], rc[:, 1])
             worse = ~(ec < err)
-            for h in range(1, 31):
+            for h in range(1, 16):
                 if not worse.any():
                     break
                 w = np.flatnonzero(worse)
-                cand[w] = base[w] - 0.5 ** h * step[w]
+                cand[w] = base[w] - 0.25 ** h * step[w]
                 fw, Jw = forward(cand[w])
                 rc[w] = fw - t[idx[w]]
                 Jc[w] = Jw

@@ -80,6 +80,15 @@ def _random_pose(rng, board, K, size, tilt, margin, dist):
     obj = board.object_points()
     centre_b = obj.mean(axis=0)
     extent = np.ptp(obj[:, :2], axis=0)
+    # the image of the board's outline bounds the image of the board (the lens map is one-to-one
+    # where it is invertible): test the outline first, distort every corner only for a good pose
+    idx = np.arange(board.size).reshape(board.rows, board.cols)
+    outline = np.unique(np.concatenate([idx[0], idx[-1], idx[:, 0], idx[:, -1]]))
+
+    def inside(q):
+        return (np.all(np.isfinite(q)) and q[:, 0].min() >= margin and q[:, 1].min() >= margin
+                and q[:, 0].max() <= w - 1 - margin and q[:, 1].max() <= h - 1 - margin)
+
     for _ in range(400):
         phi = rng.uniform(0, 2 * np.pi)
         axis = np.array([np.cos(phi), np.sin(phi), 0.0])
@@ -95,9 +104,10 @@ def _random_pose(rng, board, K, size, tilt, margin, dist):
         if np.any(pc[:, 2] <= 1e-6):
             continue
         rvec = cv2.Rodrigues(R)[0].ravel()
+        if not inside(dist.distort(project(obj[outline], K, rvec, t))):
+            continue
         q = dist.distort(project(obj, K, rvec, t))
-        if np.all(np.isfinite(q)) and q[:, 0].min() >= margin and q[:, 1].min() >= margin \
-                and q[:, 0].max() <= w - 1 - margin and q[:, 1].max() <= h - 1 - margin:
+        if inside(q):
             return rvec, t, q
     raise InputError("could not place the board inside the image; the board is too large for this camera")
 
