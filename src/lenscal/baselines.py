@@ -24,7 +24,7 @@ from .calibration import Calibration
 from .distortion import OpenCVModel, PolynomialModel, make_model
 from .errors import EstimationError, InputError
 from .observations import Observations
-from .pinhole import calibrate_pinhole, project
+from .pinhole import calibrate_from_homographies, project
 
 __all__ = ["fccm", "nmldc", "BASELINES", "FCCM_VARIANTS", "line_distances"]
 
@@ -502,7 +502,7 @@ def nmldc(obs: Observations, *, radial=2, tangential=True, fix_centre=False, sca
        loss the LM carries a structured secant model of the Hessian (:func:`_secant_lm`,
        NL2SOL-style), which the flat centre/tangential valley needs to converge in ~5-20
        iterations instead of 10-45; robust losses use :func:`lenscal.lm.levenberg_marquardt`.
-    3. Zhang (:func:`lenscal.pinhole.calibrate_pinhole`) on the undistorted corners for K; the
+    3. Zhang (:func:`lenscal.pinhole.calibrate_from_homographies`) on the undistorted corners for K; the
        coefficients are then re-expressed on the focal length, as ``hmldc`` does.
 
     **Scale degeneracy.** A plumb-line cost in pixels of the undistorted image is lowered by any
@@ -695,7 +695,7 @@ def nmldc(obs: Observations, *, radial=2, tangential=True, fix_centre=False, sca
     # 3. Zhang on the undistorted corners
     p3 = obs.board.object_points()
     q_ideal = [model.undistort(q) for q in q_views]
-    pin = calibrate_pinhole(q_ideal, p3, obs.image_size)
+    pin = calibrate_from_homographies(q_ideal, p3, None, obs.image_size)
     K = pin.K
     diag["pinhole_rms_px"] = pin.rms
     model = model.rescaled(float(np.sqrt(K[0, 0] * K[1, 1])))

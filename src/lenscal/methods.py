@@ -20,7 +20,7 @@ from .distortion import DistortionModel, PolynomialModel, make_model
 from .errors import EstimationError, InputError, InsufficientDataError
 from .fit import fit_closed_form, fit_homography_constrained, fit_pairs, theta_uncertainty
 from .observations import Observations
-from .pinhole import apply_homography, calibrate_from_homographies, calibrate_pinhole, fit_homographies_dlt
+from .pinhole import apply_homography, calibrate_from_homographies, fit_homographies_dlt
 
 __all__ = ["METHODS", "calibrate", "hmldc", "mldc", "initial_model"]
 
@@ -70,14 +70,12 @@ def initial_model(q_views, p2, template: DistortionModel, *, rounds=2):
 
 def _finish(obs, model, method, options, diagnostics, t0, *, homographies=None, refine=None, loss="linear",
             f_scale=1.0, fix_centre=False, centre_prior=None, centre_sigma=None):
-    """Zhang on the undistorted corners (from the fitted homographies when given, else OpenCV's
-    calibrateCamera with zero distortion), optional full refinement, then the Calibration."""
+    """Zhang on the undistorted corners (closed form from the fitted homographies when given, else
+    from their DLT homographies; then ML on the ideal pixels), optional full refinement, then the
+    Calibration."""
     p3 = obs.board.object_points()
     q_ideal = [model.undistort(v.corners) for v in obs.views]
-    if homographies is not None:
-        pin = calibrate_from_homographies(q_ideal, p3, homographies, obs.image_size)
-    else:
-        pin = calibrate_pinhole(q_ideal, p3, obs.image_size)
+    pin = calibrate_from_homographies(q_ideal, p3, homographies, obs.image_size)
     K, rvecs, tvecs = pin.K, pin.rvecs, pin.tvecs
     if not (np.all(np.isfinite(K)) and K[0, 0] > 0 and K[1, 1] > 0 and np.all(np.isfinite(model.coeffs))):
         raise EstimationError(f"{method}: the pinhole calibration on the undistorted corners failed "

@@ -327,10 +327,12 @@ def refine_pinhole(q_ideal_views, p_board, K0, rvecs0, tvecs0, *, max_iter=50, f
 
 
 def calibrate_from_homographies(q_ideal_views, p_board, homographies, image_size):
-    """Zhang's method on ideal pixels, started from known homographies: closed form, poses, then
-    :func:`refine_pinhole`. Falls back to :func:`calibrate_pinhole` (OpenCV) if the closed form is
-    degenerate."""
+    """Zhang's method on ideal pixels, started from known homographies (None: the linear DLT ones of
+    the ideal corners, :func:`fit_homographies_dlt`): closed form, poses, then :func:`refine_pinhole`.
+    Falls back to :func:`calibrate_pinhole` (OpenCV) if the closed form is degenerate."""
     try:
+        if homographies is None:
+            homographies = fit_homographies_dlt(np.asarray(p_board, float)[:, :2], np.stack(q_ideal_views))
         K0 = zhang_closed_form(homographies)
         poses = [pose_from_homography(K0, H) for H in homographies]
     except EstimationError:
