@@ -35,11 +35,13 @@ from lenscal.synthetic import simulate
 def _methods():
     from lenscal import methods as M
     return {
-        "hmldc": lambda o: M.hmldc(o),
-        "hmldc-full": lambda o: M.hmldc(o, refine="full"),
+        "hmldc": lambda o: M.hmldc(o),  # default: refine="full"
+        "hmldc-none": lambda o: M.hmldc(o, refine="none"),  # the distortion in isolation
         "mldc": lambda o: M.mldc(o),
-        "fccm": lambda o: fccm(o),
+        "fccm": lambda o: fccm(o),  # OpenCV k1 k2 p1 p2, as in the paper
         "fccm-k3": lambda o: fccm(o, variant="k3"),
+        "fccm-rational": lambda o: fccm(o, variant="rational"),
+        "fccm-thin_prism": lambda o: fccm(o, variant="thin_prism"),
         "nmldc": lambda o: nmldc(o),
     }
 

@@ -1,5 +1,6 @@
 """Chessboard detection and sub-pixel refinement (lenscal.detect), against rendered truth and real data."""
 import json
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -216,8 +217,9 @@ def test_detect_images_size_mismatch_and_nothing_found(tmp_path):
     blank.mkdir()
     for k in range(2):
         cv2.imwrite(str(blank / f"b{k}.png"), np.full((60, 80), 50, np.uint8))
-    with pytest.raises(EstimationError, match="found in none of the 2 images"):
+    with pytest.raises(EstimationError, match="found in none of the 2 images") as exc:
         detect_images(blank, 9, 6, workers=1, progress=False)
+    assert sorted(exc.value.failures) == ["b0.png", "b1.png"]  # every image's reason, for the CLI
     with pytest.raises(InputError, match="no image files"):
         detect_images([], 9, 6)
     empty = tmp_path / "empty"
@@ -228,6 +230,51 @@ def test_detect_images_size_mismatch_and_nothing_found(tmp_path):
         detect_images(tmp_path, 9, 6, workers=0)
     with pytest.raises(InputError, match="overlay folder"):
         detect_images(tmp_path, 9, 6, overlay_dir=tmp_path / "nope")
+
+
+def test_image_files_and_view_names(tmp_path):
+    from lenscal.detect import image_files, view_names
+    for name in ("img10.png", "img2.png", "IMG1.JPG", "notes.txt"):
+        (tmp_path / name).write_bytes(b"x")
+    (tmp_path / "sub").mkdir()
+    files = image_files(tmp_path)  # natural order, images only, not recursive
+    assert [f.name for f in files] == ["IMG1.JPG", "img2.png", "img10.png"]
+    assert [f.name for f in image_files([tmp_path / "img2.png", str(tmp_path)])][:2] == ["img2.png", "IMG1.JPG"]
+    assert view_names([tmp_path / "a.png", tmp_path / "b.png"]) == ["a.png", "b.png"]
+    assert view_names([tmp_path / "x" / "a.png", tmp_path / "y" / "a.png"])[0].endswith(str(Path("x") / "a.png"))
+    with pytest.raises(InputError, match="no image files"):
+        image_files(tmp_path / "sub")
+
+
+def test_prediction_matrices_match_explicit_predictions():
+    """The vectorised predictor of the grid growth against the explicit formulas."""
+    from lenscal.detect import _predict
+    rng = np.random.default_rng(0)
+    pp = rng.normal(size=(12, 12, 2))
+    pp[rng.random((12, 12)) < 0.3] = np.nan
+    pp[:2] = pp[-2:] = np.nan
+    pp[:, :2] = pp[:, -2:] = np.nan
+    fi, fj = np.nonzero(np.ones((8, 8), bool))
+    pred, spc, cnt = _predict(pp, fi, fj)
+    for f in range(len(fi)):
+        i, j = fi[f] + 2, fj[f] + 2
+        P = lambda di, dj: pp[i + di, j + dj]  # noqa: E731
+        cands, lat = [], []
+        for di, dj in ((1, 0), (-1, 0), (0, 1), (0, -1)):
+            p1, p2 = P(di, dj), P(2 * di, 2 * dj)
+            if np.isfinite(p1).all() and np.isfinite(p2).all():
+                cands.append(2 * p1 - p2)
+                lat.append(np.hypot(*(p1 - p2)))
+        for di, dj in ((1, 1), (1, -1), (-1, 1), (-1, -1)):
+            a, b, c = P(di, 0), P(0, dj), P(di, dj)
+            if np.isfinite(a).all() and np.isfinite(b).all() and np.isfinite(c).all():
+                cands.append(a + b - c)
+                lat.append(min(np.hypot(*v) for v in (a - c, b - c, a - b, a + b - 2 * c)))
+        assert cnt[f] == len(cands)
+        if cands:
+            assert np.allclose(pred[f], np.mean(cands, axis=0)) and np.isclose(spc[f], min(lat))
+        else:
+            assert not np.isfinite(spc[f])
 
 
 def test_draw_corners():

@@ -98,19 +98,37 @@ def _cmd_calibrate(args) -> int:
     from .calibration import save_model
     from .methods import calibrate
     from .observations import load_observations
+    if args.output is None and args.output_dir is None:
+        raise InputError("give --output FILE (the model) or, with images, --output-dir DIR (everything)")
+    if args.output_dir is None and (args.kfold is not None or args.alpha is not None or args.no_report):
+        raise InputError("--kfold, --alpha and --no-report go with --output-dir")
+    if args.kfold is not None and (args.kfold < 0 or args.kfold == 1):
+        raise InputError(f"--kfold must be 0 (no cross-validation) or >= 2, got {args.kfold}")
+    if args.alpha is not None and not 0 <= args.alpha <= 1:
+        raise InputError(f"--alpha must be in [0, 1], got {args.alpha}")
+    failures = {}
     if args.images:
         if args.observations is not None:
             raise InputError("give either images (with --board) or --observations, not both")
-        from .cli_images import detect_from_args
+        from .cli_images import _check_output_dir, detect_from_args
         from .observations import save_observations
-        obs = detect_from_args(args)
+        if args.output_dir is not None:
+            _check_output_dir(Path(args.output_dir))  # before the detection, not after
+        obs, failures = detect_from_args(args, with_failures=True)
         if args.save_observations:
             save_observations(obs, args.save_observations)
     elif args.observations is None:
         raise InputError("give --observations FILE (lenscal.observations/1) or images with --board COLSxROWS")
+    elif args.output_dir is not None:
+        raise InputError("--output-dir needs the images (it writes them undistorted); with --observations use --output")
     else:
         obs = load_observations(args.observations, skip_empty=args.skip_empty_views)
     calib = calibrate(obs, method=args.method, **_options(args))
+    if args.output_dir is not None:
+        from .cli_images import run_output_dir
+        for w in calib.diagnostics.get("warnings", []):
+            print(f"warning: {w}", file=sys.stderr)
+        return run_output_dir(args, obs, failures, calib)
     save_model(calib, args.output)
     d = calib.distortion
     fit = calib.diagnostics.get("distortion_fit", {})
@@ -185,7 +203,17 @@ def build_parser() -> argparse.ArgumentParser:
     add_detect_options(c, images_required=False)
     c.add_argument("--save-observations", metavar="FILE", help="with images: also write the detected corners")
     c.add_argument("--method", default="hmldc", help="hmldc (default), mldc, fccm, nmldc")
-    c.add_argument("--output", required=True, metavar="FILE", help="model file to write (lenscal.model/1 JSON)")
+    c.add_argument("--output", metavar="FILE", help="model file to write (lenscal.model/1 JSON)")
+    g = c.add_argument_group("one command from photos to results (with images)")
+    g.add_argument("--output-dir", metavar="DIR",
+                   help="write DIR/observations.json, model.json, undistorted/, report.html, opencv.yaml, ros.yaml "
+                        "(all or nothing) and print a summary with the held-out error")
+    g.add_argument("--kfold", type=int, metavar="K",
+                   help="with --output-dir: K-fold cross-validation for the held-out error (default 5; 0 = none; "
+                        "needs 6+ views)")
+    g.add_argument("--no-report", action="store_true", help="with --output-dir: skip report.html (the slowest part)")
+    g.add_argument("--alpha", type=float, metavar="A",
+                   help="with --output-dir: output camera of the undistorted images, as `lenscal undistort --alpha`")
     c.add_argument("--skip-empty-views", action="store_true", help="ignore views with no detected corner")
     _add_fit_options(c)
     c.set_defaults(run=_cmd_calibrate)

@@ -19,9 +19,13 @@ Pipeline of :func:`detect_corners` (vectorised over corners throughout):
    are predicted, refined and kept if they pass the X test and agree with their neighbours.
    A growth that went along the diagonals (unused candidates at its cell centres) is discarded.
    The candidates are computed at the image scale, then (if the board is not complete) on the
-   image reduced 2x and 4x (large, blurred squares), then enlarged 2x at a finer scale (squares of
-   2-4 px). A complete board covering under 20% of the image may be a picture of a board (a
-   monitor in the scene): the coarser scales are searched too and the largest board wins.
+   image reduced 2x and 4x (large, blurred squares; skipped when the grid grown at the image scale
+   has squares too small for them), then enlarged 2x at a finer scale (squares of 2-4 px; only
+   the bounding box of that grid, if it holds most of the board). Where squares are small and
+   over 2% of the board is missing at the image scale, the enlarged scale is tried before the
+   missing corners are predicted and refined (which happens only if it fails too). A complete
+   board covering under 20% of the image may be a picture of a board (a monitor in the scene):
+   the coarser scales are searched too and the largest board wins.
 2. **OpenCV fallbacks**: ``cv2.findChessboardCornersSB`` (NORMALIZE_IMAGE | EXHAUSTIVE | ACCURACY),
    then the classic ``cv2.findChessboardCorners`` (ADAPTIVE_THRESH | NORMALIZE_IMAGE) +
    ``cornerSubPix`` (window scaled to the squares). ``detectors=`` chooses and orders them.
@@ -74,7 +78,7 @@ from .errors import EstimationError, InputError
 from .observations import Observations, View
 
 __all__ = ["read_image", "detect_corners", "detect_images", "refine_corners", "DetectionResult",
-           "draw_corners", "IMAGE_EXTENSIONS", "DETECTORS"]
+           "draw_corners", "image_files", "view_names", "IMAGE_EXTENSIONS", "DETECTORS"]
 
 IMAGE_EXTENSIONS = (".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp", ".pgm", ".ppm", ".pnm")
 DETECTORS = ("grid", "sb", "classic")
@@ -224,12 +228,16 @@ def _saddle_candidates(g, sigma, n_expected, upsample=1):
     Ixx = cv2.Sobel(G, cv2.CV_32F, 2, 0, ksize=3)
     Iyy = cv2.Sobel(G, cv2.CV_32F, 0, 2, ksize=3)
     Ixy = cv2.Sobel(G, cv2.CV_32F, 1, 1, ksize=3)
-    S = Ixy * Ixy - Ixx * Iyy
+    S = cv2.subtract(cv2.multiply(Ixy, Ixy), cv2.multiply(Ixx, Iyy))
     dil = cv2.dilate(S, np.ones((3, 3), np.uint8))
-    m = (S >= dil) & (S > 0)
-    m[:1] = m[-1:] = False
-    m[:, :1] = m[:, -1:] = False
-    ys, xs = np.nonzero(m)
+    m = cv2.bitwise_and(cv2.compare(S, dil, cv2.CMP_GE), cv2.compare(S, 0, cv2.CMP_GT))
+    m[:1] = m[-1:] = 0
+    m[:, :1] = m[:, -1:] = 0
+    nz = cv2.findNonZero(m)  # row by row, as np.nonzero
+    if nz is None:
+        return None
+    nz = nz.reshape(-1, 2)  # (x, y) pairs; (M, 1, 2) in OpenCV 4, (M, 2) in 5
+    xs, ys = nz[:, 0].astype(np.intp), nz[:, 1].astype(np.intp)
     vals = S[ys, xs]
     if vals.size < 9:
         return None
@@ -288,35 +296,58 @@ _PRED_DJ = np.array([o[1] for o in _PRED_OFFS])
 _PRED_AT = {o: k for k, o in enumerate(_PRED_OFFS)}
 
 
+def _prediction_matrices():
+    """Coefficients (8, 12) of the 8 predictions of a cell from its 12 neighbours of _PRED_OFFS
+    (4 linear extrapolations along rows/columns, 4 parallelograms), the neighbours each needs,
+    and the coefficients (20, 12) of the lattice vectors each sees (1 per extrapolation, 4 per
+    parallelogram)."""
+    at = _PRED_AT
+    M = np.zeros((8, 12))
+    L = np.zeros((20, 12))
+    for k, (di, dj) in enumerate(((1, 0), (-1, 0), (0, 1), (0, -1))):
+        M[k, at[di, dj]], M[k, at[2 * di, 2 * dj]] = 2.0, -1.0
+        L[k, at[di, dj]], L[k, at[2 * di, 2 * dj]] = 1.0, -1.0
+    for k, (di, dj) in enumerate(((1, 1), (1, -1), (-1, 1), (-1, -1))):
+        a, b, c = at[di, 0], at[0, dj], at[di, dj]
+        M[4 + k, a], M[4 + k, b], M[4 + k, c] = 1.0, 1.0, -1.0
+        r = 4 + k  # vector v of parallelogram k in row 4 + 4 v + k: 4 blocks of 4 columns
+        L[r, a], L[r, c] = 1.0, -1.0  # a - c
+        L[r + 4, b], L[r + 4, c] = 1.0, -1.0  # b - c
+        L[r + 8, a], L[r + 8, b] = 1.0, -1.0  # a - b
+        L[r + 12, a], L[r + 12, b], L[r + 12, c] = 1.0, 1.0, -2.0  # a + b - 2c
+    return M, M != 0, L, L != 0
+
+
+_PRED_M, _PRED_NEED, _PRED_L, _PRED_LNEED = _prediction_matrices()
+_PRED_M_T, _PRED_L_T = _PRED_M.T.copy(), _PRED_L.T.copy()
+_PRED_NEED_T, _PRED_LNEED_T = _PRED_NEED.T.astype(np.float64), _PRED_LNEED.T.astype(np.float64)
+
+
 def _predict(pp, fi, fj):
     """Predicted positions of grid cells (fi, fj) of the 2-padded position grid ``pp`` from their
     placed neighbours; returns (pred (F, 2), lattice (F,), count (F,)) where ``lattice`` is the
     shortest lattice vector seen (edges and diagonals: under strong shear a diagonal is the
     shortest, and it bounds how far a prediction may be from the right node)."""
-    B = pp[(fi + 2)[:, None] + _PRED_DI[None], (fj + 2)[:, None] + _PRED_DJ[None]]  # (F, 12, 2)
-    at = _PRED_AT
-    preds, sps = [], []
-    for di, dj in ((1, 0), (-1, 0), (0, 1), (0, -1)):
-        p1 = B[:, at[di, dj]]
-        p2 = B[:, at[2 * di, 2 * dj]]
-        preds.append(2 * p1 - p2)
-        d = p1 - p2
-        sps.append(d[:, 0] ** 2 + d[:, 1] ** 2)
-    for di, dj in ((1, 1), (1, -1), (-1, 1), (-1, -1)):
-        a = B[:, at[di, 0]]
-        b = B[:, at[0, dj]]
-        c = B[:, at[di, dj]]
-        preds.append(a + b - c)
-        d1, d2, d3, d4 = a - c, b - c, a - b, a + b - 2 * c
-        sps.append(np.minimum(np.minimum(d1[:, 0] ** 2 + d1[:, 1] ** 2, d2[:, 0] ** 2 + d2[:, 1] ** 2),
-                              np.minimum(d3[:, 0] ** 2 + d3[:, 1] ** 2, d4[:, 0] ** 2 + d4[:, 1] ** 2)))
-    preds = np.stack(preds, 1)
-    sps = np.stack(sps, 1)
-    okp = np.isfinite(preds[:, :, 0])
+    W = pp.shape[1]
+    lin = ((fi + 2) * W + (fj + 2))[:, None] + (_PRED_DI * W + _PRED_DJ)[None]
+    B = np.take(pp.reshape(-1, 2), lin, axis=0)  # (F, 12, 2); take: much faster than fancy indexing
+    Bx, By = B[..., 0], B[..., 1]
+    miss = np.isnan(Bx)
+    Bx = np.where(miss, 0.0, Bx)
+    By = np.where(miss, 0.0, By)
+    missf = miss.astype(np.float64)
+    okp = (missf @ _PRED_NEED_T) == 0  # (F, 8): every neighbour the prediction needs is placed
+    oks = (missf @ _PRED_LNEED_T) == 0  # (F, 20)
+    vx, vy = Bx @ _PRED_L_T, By @ _PRED_L_T  # (F, 20) lattice vectors
+    sq = np.where(oks, vx * vx + vy * vy, np.inf)
+    diag = np.minimum(np.minimum(sq[:, 4:8], sq[:, 8:12]), np.minimum(sq[:, 12:16], sq[:, 16:20]))
+    sps = np.where(okp, np.concatenate([sq[:, :4], diag], 1), np.inf)  # (F, 8)
+    w = okp.astype(np.float64)
     cnt = okp.sum(1)
     with np.errstate(invalid="ignore", divide="ignore"):
-        pred = np.where(okp[:, :, None], preds, 0.0).sum(1) / cnt[:, None]
-        spc = np.sqrt(np.where(np.isfinite(sps), sps, np.inf).min(1))
+        pred = np.column_stack([np.einsum("fp,fp->f", Bx @ _PRED_M_T, w),
+                                np.einsum("fp,fp->f", By @ _PRED_M_T, w)]) / cnt[:, None]
+        spc = np.sqrt(sps.min(1))
     return pred, spc, cnt
 
 
@@ -363,12 +394,17 @@ def _grow(P, H, tree, s, size, tol=0.3, Hn=None):
         used[k] = True
     idxp = -np.ones((size + 2, size + 2), np.intp)
     idxp[1:-1, 1:-1] = idx
-    ker = np.ones((3, 3), np.uint8)
+    ker5 = np.ones((5, 5), np.uint8)
+    filled = (idx >= 0).astype(np.uint8)
+    recent = filled.copy()
+    inner = np.zeros((size, size), bool)
+    inner[2:-2, 2:-2] = True
+    n4i = np.array([1, -1, 0, 0])
+    n4j = np.array([0, 0, 1, -1])
     for _ in range(4 * size):
-        filled = (idx >= 0).astype(np.uint8)
-        front = (cv2.dilate(filled, ker) > 0) & (filled == 0)
-        front[:2] = front[-2:] = False
-        front[:, :2] = front[:, -2:] = False
+        # empty cells whose predictors (up to 2 nodes away) changed: the others would be refused
+        # again (cells with no placed neighbour get no prediction)
+        front = (cv2.dilate(recent, ker5) > 0) & (filled == 0) & inner
         fi, fj = np.nonzero(front)
         if fi.size == 0:
             break
@@ -378,12 +414,10 @@ def _grow(P, H, tree, s, size, tol=0.3, Hn=None):
             break
         fi, fj, pred, spc = fi[has], fj[has], pred[has], spc[has]
         dd, kk = tree.query(pred, k=1)
-        ok = (dd < tol * spc) & ~used[kk]
         # polarity: opposite to every placed 4-neighbour
-        for di, dj in ((1, 0), (-1, 0), (0, 1), (0, -1)):
-            kn = idxp[fi + 1 + di, fj + 1 + dj]
-            bad = (kn >= 0) & (_polarity(Hn[kk], Hn[np.maximum(kn, 0)]) > 0.3)
-            ok &= ~bad
+        kn = idxp[(fi + 1)[:, None] + n4i[None], (fj + 1)[:, None] + n4j[None]]  # (F, 4)
+        bad = (kn >= 0) & (_polarity(Hn[kk][:, None, :], Hn[np.maximum(kn, 0)]) > 0.3)
+        ok = (dd < tol * spc) & ~used[kk] & ~bad.any(1)
         if not ok.any():
             break
         fi, fj, kk, dd = fi[ok], fj[ok], kk[ok], dd[ok]
@@ -395,6 +429,9 @@ def _grow(P, H, tree, s, size, tol=0.3, Hn=None):
         idxp[fi + 1, fj + 1] = kk
         pp[fi + 2, fj + 2] = P[kk]
         used[kk] = True
+        filled[fi, fj] = 1
+        recent[:] = 0
+        recent[fi, fj] = 1
     return idx
 
 
@@ -433,16 +470,18 @@ def _extrapolate(pos, rings=1):
     return E
 
 
-def _xness(refiner, pos, s=0.3):
+def _xness(refiner, pos, s=0.3, mask=None):
     """X test of every node of the position grid ``pos`` (n0, n1, 2): the smoothed image is
     sampled inside the four squares around the node, at +/-``s`` squares along both board axes
     (local affine frame from the neighbouring nodes; the smoothing follows the local square size
     as in the refinement); the score is min/max of the four steps between neighbouring samples,
     0 unless the diagonal samples agree in sign (1 = ideal inner corner: dark/bright/dark/bright;
     0 = a corner of a single square, e.g. against the border, or an edge). NaN where unknown
-    (samples outside the image)."""
+    (samples outside the image). ``mask``: test only these nodes (NaN elsewhere)."""
     X = np.full(pos.shape[:2], np.nan)
     placed = np.isfinite(pos[..., 0])
+    if mask is not None:
+        placed &= mask
     if not placed.any():
         return X
     nodes = np.nonzero(placed)
@@ -588,15 +627,15 @@ def _drop_outliers(G, thr=0.25, rounds=4):
     returns the number removed."""
     n0, n1 = G.shape[:2]
     removed = 0
+    R = np.zeros((n0, n1))
+    todo = np.ones((n0, n1), bool)  # nodes whose residual is to be (re)computed
+    ker5 = np.ones((5, 5), np.uint8)
     for _ in range(rounds):
         placed = np.isfinite(G[..., 0])
-        nodes = np.nonzero(placed)
-        if nodes[0].size == 0:
-            break
-        ii, jj = nodes
-        res = _loo_residual(G, nodes)
-        R = np.full((n0, n1), 0.0)
-        R[ii, jj] = np.nan_to_num(res)
+        nodes = np.nonzero(placed & todo)
+        R[~placed] = 0.0
+        if nodes[0].size:
+            R[nodes] = np.nan_to_num(_loo_residual(G, nodes))
         bad = R > thr
         if not bad.any():
             break
@@ -604,6 +643,8 @@ def _drop_outliers(G, thr=0.25, rounds=4):
         worst = bad & (R >= Rmax)
         G[worst] = np.nan
         removed += int(worst.sum())
+        # a residual depends on the 5x5 neighbourhood only
+        todo = cv2.dilate(worst.astype(np.uint8), ker5) > 0
     return removed
 
 
@@ -635,8 +676,9 @@ def _global_outliers(G, thr=0.3):
     y = q - ph
     for _ in range(4):
         # weighted normal equations with einsum (no multi-threaded BLAS for these small fits)
-        M = np.einsum("ni,nj,n->ij", D, D, w) + np.eye(D.shape[1]) * 1e-9
-        coef = np.linalg.solve(M, np.einsum("ni,nd,n->id", D, y, w))
+        Dw = D * w[:, None]
+        M = np.einsum("ni,nj->ij", Dw, D) + np.eye(D.shape[1]) * 1e-9
+        coef = np.linalg.solve(M, np.einsum("ni,nd->id", Dw, y))
         res = np.hypot(*(y - np.einsum("ni,id->nd", D, coef)).T) / step
         w = np.clip(1 - (res / (2 * thr)) ** 2, 0, None) ** 2 + 1e-9
     bad[ok] = res > thr
@@ -666,7 +708,7 @@ class _Refiner:
     n_max = 24  # samples per side of the window
     step_px = 1.0  # wanted sample spacing
     rho_px_max = 10.0  # the fine window's half-width is at most this many pixels
-    budget = 60_000  # sample pairs per refinement step over all corners
+    budget = 40_000  # sample pairs per refinement step over all corners
     tol_px = 0.002  # a corner stops iterating when its step is below this
     coarse_above_px = 16.0  # squares larger than this get a coarse round first
 
@@ -701,12 +743,8 @@ class _Refiner:
         a bilinear sample is one gather."""
         key = id(img)
         if key not in self._quads:
-            Hh, Ww = img.shape
-            q = np.zeros((Hh, Ww, 4), np.float32)
-            q[..., 0] = img
-            q[:, :-1, 1] = img[:, 1:]
-            q[:-1, :, 2] = img[1:]
-            q[:-1, :-1, 3] = img[1:, 1:]
+            P = cv2.copyMakeBorder(np.asarray(img, np.float32), 0, 1, 0, 1, cv2.BORDER_CONSTANT, value=0)
+            q = cv2.merge([P[:-1, :-1], P[:-1, 1:], P[1:, :-1], P[1:, 1:]])  # interleaved (H, W, 4)
             self._quads[key] = (img, q.reshape(-1, 4))
         return self._quads[key][1]
 
@@ -714,17 +752,20 @@ class _Refiner:
         """Bilinear value and gradient of ``img`` at ``p`` (..., 2); NaN outside the image."""
         Hh, Ww = img.shape
         quad = self._quad(img)
-        x = p[..., 0]
-        y = p[..., 1]
-        with np.errstate(invalid="ignore"):
-            ok = (x >= 0) & (y >= 0) & (x < Ww - 1) & (y < Hh - 1)
-        x = np.where(ok, x, 0.0)
-        y = np.where(ok, y, 0.0)
+        # float32 positions: ~1e-4 px at the image's far end, far below the corner accuracy
+        x = p[..., 0].astype(np.float32)
+        y = p[..., 1].astype(np.float32)
         x0 = np.floor(x)
         y0 = np.floor(y)
-        fx = (x - x0).astype(np.float32)
-        fy = (y - y0).astype(np.float32)
-        v = quad[y0.astype(np.intp) * Ww + x0.astype(np.intp)]  # (..., 4)
+        with np.errstate(invalid="ignore"):
+            ok = (x0 >= 0) & (y0 >= 0) & (x0 < Ww - 1) & (y0 < Hh - 1)  # False for NaN
+        fx = np.where(ok, x - x0, np.float32(0))
+        fy = np.where(ok, y - y0, np.float32(0))
+        if Hh * Ww < 1 << 24:  # float32 holds the pixel index exactly
+            lin = np.where(ok, y0 * np.float32(Ww) + x0, np.float32(0)).astype(np.intp)
+        else:
+            lin = np.where(ok, y0, 0).astype(np.intp) * Ww + np.where(ok, x0, 0).astype(np.intp)
+        v = quad[lin]  # (..., 4)
         v00, v01, v10, v11 = v[..., 0], v[..., 1], v[..., 2], v[..., 3]
         dtop = v01 - v00
         dbot = v11 - v10
@@ -892,13 +933,25 @@ def _grid_detect(g, cols, rows, refiner):
     h, w = g.shape
     passes = [(1, 1.0)] + [(f, 1.0) for f in (0.5, 0.25) if min(h, w) * f >= 120] + [(2, 1.4)]
     complete = None
+    resume = []  # grids whose filling was cut short (see _fit_window's quick)
+    box = None  # (x0, y0, x1, y1) around a grid grown at the image scale
+    step90 = None  # 90th percentile of the square size (px) of a large grid grown at the image scale
     for upsample, sigma in passes:
         if upsample > 1 and complete is not None:
             break
-        cand = _saddle_candidates(g, sigma, n, upsample)
+        if upsample < 1 and complete is None and step90 is not None and step90 * upsample < 6.0:
+            continue  # the squares are small: reducing the image cannot help, enlarging it may
+        x0 = y0 = 0
+        gp = g
+        if upsample > 1 and box is not None:  # enlarge only where the board is
+            x0, y0, x1, y1 = box
+            gp = g[y0:y1, x0:x1]
+        cand = _saddle_candidates(gp, sigma, n, upsample)
         if cand is None:
             continue
         P, H, resp = cand
+        if x0 or y0:
+            P = P + np.array([x0, y0], float)
         if len(P) < n:
             reason = f"only {len(P)} corner candidates, the board has {n}"
             continue
@@ -932,7 +985,22 @@ def _grid_detect(g, cols, rows, refiner):
             continue
         idx = best[1]
         pos = np.where((idx >= 0)[..., None], P[np.maximum(idx, 0)], np.nan)
-        G, extra = _fit_window(pos, refiner, rows, cols)
+        if upsample == 1 and best[0] >= n // 2:
+            steps = _local_steps(pos)[idx >= 0]
+            step90 = float(np.percentile(steps, 90))
+            if best[0] >= 0.9 * n:  # most of the board: its bounding box + 3 squares
+                q = pos[idx >= 0]
+                m = 3 * step90 + 8
+                box = (max(int(q[:, 0].min() - m), 0), max(int(q[:, 1].min() - m), 0),
+                       min(int(q[:, 0].max() + m) + 1, w), min(int(q[:, 1].max() + m) + 1, h))
+        quick = {} if upsample < passes[-1][0] else None  # a finer pass follows
+        if quick is not None and upsample == 1 and step90 is not None and step90 < 12.0:
+            # small squares: the next pass is the enlarged one, which finds many corners missing
+            # here more reliably (and faster) than predicting and refining them (a few are filled)
+            quick["no_fill"] = 0.02
+        G, extra = _fit_window(pos, refiner, rows, cols, quick=quick)
+        if quick and quick.get("stopped"):
+            resume.append(pos)
         if G is None:
             reason = extra or f"the grid found has {best[0]} nodes, too few for a {cols}x{rows} board"
             if extra and complete is None:  # a bigger board: no other scale will change that
@@ -953,6 +1021,12 @@ def _grid_detect(g, cols, rows, refiner):
         reason = f"{nmiss} of {n} corners not found"
     if complete is not None:
         return complete[0], ""
+    for pos in resume:  # the fillings cut short for the finer pass, which did not complete the board
+        G, extra = _fit_window(pos, refiner, rows, cols)
+        if G is not None and extra == 0:
+            return G, ""
+        if G is not None and (best_G is None or extra < best_G[1]):
+            best_G = (G, extra)
     if best_G is not None:
         return best_G[0], f"{best_G[1]} of {n} corners not found"
     return None, reason
@@ -977,7 +1051,7 @@ def _fill_step(pos, refiner, missing, x_thr):
     start = pos.copy()
     refiner.refine(pos, (ni, nj), outer=2, inner=3)
     _reject_runaways(pos, start, (ni, nj), frac=0.35)
-    X = _xness(refiner, pos)
+    X = _xness(refiner, pos, mask=new)
     fail = new & ~(np.nan_to_num(X) > x_thr)
     pos[fail] = np.nan
     # a new node must agree with its neighbours (leave-one-out fit)
@@ -989,17 +1063,29 @@ def _fill_step(pos, refiner, missing, x_thr):
     return new
 
 
-def _fit_window(pos, refiner, rows, cols, rounds=12, x_thr=0.35):
+def _fit_window(pos, refiner, rows, cols, rounds=12, x_thr=0.35, quick=None):
     """Choose the board window in the grown grid and fill its holes. Returns ``(G, n_missing)``,
-    or ``(None, reason)`` / ``(None, None)`` when no window fits."""
+    or ``(None, reason)`` / ``(None, None)`` when no window fits.
+    ``quick``: a dict; if given, the filling stops after a round that kept under half of the
+    nodes it tried — or, when more than a fraction ``quick["no_fill"]`` of the board is missing,
+    before filling anything — and ``quick["stopped"]`` is set: a finer pass of the detector may
+    do better and faster, and if it does not, this is called again without ``quick``."""
     n = rows * cols
     pos = pos.copy()
     _drop_outliers(pos)
     tried = np.zeros(pos.shape[:2], bool)
     refined = False
+    X = _xness(refiner, pos)
+    ker5 = np.ones((5, 5), np.uint8)
+
+    def update_x(changed):  # an X score depends on the 5x5 neighbourhood only
+        m = cv2.dilate(changed.astype(np.uint8), ker5) > 0
+        if m.any():
+            X[m] = _xness(refiner, pos, mask=m)[m]
+
     for _ in range(rounds):
         placed = np.isfinite(pos[..., 0])
-        Xm = np.nan_to_num(_xness(refiner, pos)) > x_thr
+        Xm = np.nan_to_num(X) > x_thr
         win = _best_window(Xm, placed, rows, cols)
         if win is None or win[6] < 0.5 * n:
             return None, None
@@ -1007,29 +1093,45 @@ def _fit_window(pos, refiner, rows, cols, rounds=12, x_thr=0.35):
         inwin = np.zeros(placed.shape, bool)
         inwin[r0:r0 + h, c0:c0 + w] = True
         # window nodes that fail the X test are dropped (and re-predicted)
-        pos[inwin & placed & ~Xm] = np.nan
+        drop = inwin & placed & ~Xm
+        pos[drop] = np.nan
         missing = inwin & ~Xm & ~tried
         if not missing.any():
+            update_x(drop)
+            break
+        if quick is not None and quick.get("no_fill") and missing.sum() > quick["no_fill"] * n:
+            quick["stopped"] = True
+            update_x(drop)
             break
         if not refined:
             # holes to fill: predict them from refined neighbours (raw candidates can be ~1 px off
-            # where squares are small, too far for a prediction across a 3 px square)
-            nodes = np.nonzero(np.isfinite(pos[..., 0]))
+            # where squares are small, too far for a prediction across a 3 px square). Only the
+            # nodes near the holes matter (predictions, local maps and tests reach 2 nodes away)
+            near = cv2.dilate(missing.astype(np.uint8), np.ones((7, 7), np.uint8)) > 0
+            nodes = np.nonzero(np.isfinite(pos[..., 0]) & near)
             start = pos.copy()
             refiner.refine(pos, nodes, outer=1, inner=3)
             _reject_runaways(pos, start, nodes, frac=0.35)
             refined = True
+            changed = drop.copy()
+            changed[nodes] = True
+            update_x(changed)
             continue
         # predictions come from X nodes only
         base = np.where(Xm[..., None], pos, np.nan)
         new = _fill_step(base, refiner, missing, x_thr)
         if not new.any():
+            update_x(drop)
             break
         tried |= new
         ok = new & np.isfinite(base[..., 0])
         pos[ok] = base[ok]
+        update_x(drop | ok)
+        if quick is not None and 2 * int(ok.sum()) < int(new.sum()):
+            quick["stopped"] = True
+            break
     placed = np.isfinite(pos[..., 0])
-    Xm = np.nan_to_num(_xness(refiner, pos)) > x_thr
+    Xm = np.nan_to_num(X) > x_thr
     win = _best_window(Xm, placed, rows, cols)
     if win is None or win[6] < 0.5 * n:
         return None, None
@@ -1377,6 +1479,29 @@ def _view_names(paths):
     return [str(p) for p in paths]
 
 
+def image_files(paths) -> list:
+    """The image files of ``paths`` (files, or folders: their PNG/JPEG/TIFF/BMP/PNM files in natural
+    name order, img2 before img10), as Paths in input order; none -> InputError."""
+    if isinstance(paths, (str, os.PathLike)):
+        paths = [paths]
+    files = []
+    for p in paths:
+        p = Path(p)
+        if p.is_dir():
+            files += sorted((f for f in p.iterdir() if f.suffix.lower() in IMAGE_EXTENSIONS and f.is_file()),
+                            key=_natural_key)
+        else:
+            files.append(p)
+    if not files:
+        raise InputError("no image files given (or the folders hold no PNG/JPEG/TIFF/BMP/PNM images)")
+    return files
+
+
+def view_names(files) -> list:
+    """The view names :func:`detect_images` gives ``files``: file names, full paths when names repeat."""
+    return _view_names([Path(f) for f in files])
+
+
 def detect_images(paths, cols: int, rows: int, *, spacing: float = 1.0, unit: str = "square",
                   workers: int = 2, progress: bool = True, overlay_dir=None, refine: bool = True,
                   detectors=DETECTORS):
@@ -1396,18 +1521,7 @@ def detect_images(paths, cols: int, rows: int, *, spacing: float = 1.0, unit: st
     """
     cols, rows = _check_pattern(cols, rows)
     board = Board(rows=rows, cols=cols, spacing=spacing, unit=unit)
-    if isinstance(paths, (str, os.PathLike)):
-        paths = [paths]
-    files = []
-    for p in paths:
-        p = Path(p)
-        if p.is_dir():
-            files += sorted((f for f in p.iterdir() if f.suffix.lower() in IMAGE_EXTENSIONS and f.is_file()),
-                            key=_natural_key)
-        else:
-            files.append(p)
-    if not files:
-        raise InputError("no image files given (or the folders hold no PNG/JPEG/TIFF/BMP/PNM images)")
+    files = image_files(paths)
     if isinstance(workers, bool) or not isinstance(workers, (int, np.integer)) or workers < 1:
         raise InputError(f"`workers` must be a positive integer, got {workers!r}")
     if overlay_dir is not None and not Path(overlay_dir).is_dir():
@@ -1452,7 +1566,9 @@ def detect_images(paths, cols: int, rows: int, *, spacing: float = 1.0, unit: st
         raise InputError(f"images differ in size: {desc}; calibrate each camera/resolution separately")
     if not views:
         first = next(iter(failures.items()), ("", ""))
-        raise EstimationError(f"the {cols}x{rows} board was found in none of the {len(files)} images "
+        err = EstimationError(f"the {cols}x{rows} board was found in none of the {len(files)} images "
                               f"(e.g. {first[0]}: {first[1]})")
+        err.failures = failures  # {name: reason} of every image, for callers that list them
+        raise err
     (w, h), = sizes.keys()
     return Observations((w, h), board, views), failures

@@ -1,0 +1,182 @@
+"""`lenscal calibrate PHOTOS --output-dir OUT`: one command from a folder of photos to the model,
+the undistorted photos, the report and the exports; per-image failures, bad input, all or nothing.
+Small rendered images (640x480, a 9x7 board, 6 views) keep it fast; one run makes the report."""
+import json
+import os
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from lenscal.board import Board
+from lenscal.calibration import load_model
+from lenscal.cli import main
+from lenscal.observations import load_observations
+
+BOARD = Board(rows=7, cols=9, spacing=20.0, unit="mm")
+N_VIEWS = 6
+
+
+@pytest.fixture(scope="module")
+def photos(tmp_path_factory):
+    """A folder of rendered photos (img1.png .. img7.png), a photo without a board, a text file."""
+    from lenscal.render import render_view
+    from lenscal.synthetic import simulate
+    sim = simulate("soft", 0.0, rng=4, n_train=N_VIEWS, n_test=0, board=BOARD)
+    d = tmp_path_factory.mktemp("photos")
+    for k, v in enumerate(sim.views[:N_VIEWS]):
+        img, _ = render_view(BOARD, sim.camera.K, sim.camera.distortion, v["rvec"], v["tvec"], sim.camera.image_size,
+                             supersample=1, noise_grey=1.0, rng=k)
+        cv2.imwrite(str(d / f"img{k + 1}.png"), img)
+    cv2.imwrite(str(d / "wall.png"), np.full((480, 640), 128, np.uint8))  # no board
+    (d / "notes.txt").write_text("not an image")  # not an image extension: ignored in a folder
+    return d
+
+
+def _args(photos, out, *extra):
+    return ["calibrate", str(photos), "--board", "9x7", "--spacing", "20", "--unit", "mm", "--output-dir", str(out),
+            "--workers", "1", "--no-progress", *extra]
+
+
+def _leftovers(folder):
+    return [p.name for p in Path(folder).iterdir() if p.name.startswith(".") and p.name.endswith(".tmp")]
+
+
+@pytest.fixture(scope="module")
+def run(photos, tmp_path_factory):
+    """One successful run; returns (OUT, stderr, exit code)."""
+    base = tmp_path_factory.mktemp("run")
+    out = base / "OUT"
+    import contextlib
+    import io
+    err = io.StringIO()
+    with contextlib.redirect_stderr(err):
+        rc = main(_args(photos, out, "--output", str(base / "copy-model.json")))
+    return out, err.getvalue(), rc
+
+
+def test_one_command_writes_everything(run, photos):
+    out, err, rc = run
+    assert rc == 0, err
+    names = sorted(p.name for p in out.iterdir())
+    assert names == sorted(["observations.json", "model.json", "undistorted", "report.html", "opencv.yaml", "ros.yaml"])
+    obs = load_observations(out / "observations.json")
+    assert len(obs) == N_VIEWS and obs.board.cols == 9 and obs.board.rows == 7
+    calib = load_model(out / "model.json")
+    assert calib.camera_matrix is not None and calib.image_size == (640, 480)
+    # every readable photo undistorted, the one without a board too; same size and format
+    und = sorted(p.name for p in (out / "undistorted").iterdir())
+    assert und == sorted([f"img{k + 1}.png" for k in range(N_VIEWS)] + ["wall.png"])
+    assert cv2.imread(str(out / "undistorted" / "img1.png")).shape[:2] == (480, 640)
+    page = (out / "report.html").read_text()
+    assert page.startswith("<!DOCTYPE html>") and "data:image/png;base64," in page
+    yml = (out / "opencv.yaml").read_text()
+    assert "camera_matrix" in yml and "distortion_coefficients" in yml
+    assert "camera_matrix" in (out / "ros.yaml").read_text()
+    # the model is also where --output said
+    assert json.loads((out.parent / "copy-model.json").read_text()) == json.loads((out / "model.json").read_text())
+    assert not _leftovers(out.parent)
+
+
+def test_summary_names_failures_and_gives_held_out_error(run):
+    _, err, _ = run
+    assert "wall.png" in err  # the photo without a board, by name
+    assert f"views: {N_VIEWS} of {N_VIEWS + 1} images used" in err
+    assert "reprojection error" in err and "RMS" in err
+    assert "held-out (5-fold cross-validation" in err
+    assert "conversion error" in err  # the OpenCV/ROS export is an approximation: say by how much
+    assert "notes.txt" not in err  # a folder's non-images are not photos
+
+
+def test_rerun_replaces_results_keeps_other_files(photos, tmp_path, capsys):
+    out = tmp_path / "OUT"
+    (out / "undistorted").mkdir(parents=True)
+    (out / "undistorted" / "stale.png").write_bytes(b"old")
+    (out / "model.json").write_text("{}")
+    (out / "report.html").write_text("of another model")
+    (out / "mine.txt").write_text("keep me")
+    assert main(_args(photos, out, "--kfold", "0", "--no-report")) == 0
+    err = capsys.readouterr().err
+    assert "held-out error: skipped" in err and "report: not written (--no-report)" in err
+    assert (out / "mine.txt").read_text() == "keep me"
+    assert not (out / "report.html").exists()  # not made this time: the old one would mislead
+    assert not (out / "undistorted" / "stale.png").exists()
+    assert load_model(out / "model.json").camera_matrix is not None
+    assert not _leftovers(tmp_path) and not _leftovers(out)
+
+
+def test_failure_leaves_no_partial_output(photos, tmp_path, capsys, monkeypatch):
+    import lenscal.report as report
+
+    def boom(*a, **k):
+        raise OSError("disk full")
+    monkeypatch.setattr(report, "write_report", boom)
+    out = tmp_path / "OUT"
+    assert main(_args(photos, out, "--kfold", "0")) == 2
+    assert "disk full" in capsys.readouterr().err
+    assert not out.exists() and not _leftovers(tmp_path)
+    # an existing OUT stays as it was
+    out.mkdir()
+    (out / "model.json").write_text("{}")
+    assert main(_args(photos, out, "--kfold", "0")) == 2
+    assert sorted(p.name for p in out.iterdir()) == ["model.json"] and (out / "model.json").read_text() == "{}"
+    assert not _leftovers(tmp_path)
+
+
+def test_nothing_usable_exit_2(tmp_path, capsys):
+    d = tmp_path / "photos"
+    d.mkdir()
+    cv2.imwrite(str(d / "a.png"), np.full((120, 160), 200, np.uint8))
+    (d / "b.png").write_bytes(b"")  # zero bytes
+    (d / "c.jpg").write_bytes(b"not a jpeg")
+    out = tmp_path / "OUT"
+    assert main(["calibrate", str(d), "--board", "9x7", "--output-dir", str(out), "--workers", "1",
+                 "--no-progress"]) == 2
+    err = capsys.readouterr().err
+    assert "b.png" in err and "c.jpg" in err and "empty" in err
+    assert "found in none" in err
+    assert not out.exists() and not _leftovers(tmp_path)
+
+
+@pytest.mark.parametrize("case, msg", [
+    ("out-is-file", "not a folder"),
+    ("no-output", "--output-dir"),
+    ("observations", "--output-dir needs the images"),
+    ("kfold-1", "--kfold"),
+    ("alpha-alone", "go with --output-dir"),
+    ("bad-alpha", "--alpha must be in [0, 1]"),
+    ("no-parent", "does not exist"),
+])
+def test_bad_input(case, msg, photos, tmp_path, capsys):
+    out = tmp_path / "OUT"
+    if case == "out-is-file":
+        out.write_text("x")
+        argv = _args(photos, out)
+    elif case == "no-output":
+        argv = ["calibrate", str(photos), "--board", "9x7", "--workers", "1", "--no-progress"]
+    elif case == "observations":
+        (tmp_path / "obs.json").write_text("{}")
+        argv = ["calibrate", "--observations", str(tmp_path / "obs.json"), "--output-dir", str(out)]
+    elif case == "kfold-1":
+        argv = _args(photos, out, "--kfold", "1")
+    elif case == "alpha-alone":
+        argv = ["calibrate", str(photos), "--board", "9x7", "--output", str(tmp_path / "m.json"), "--alpha", "0"]
+    elif case == "bad-alpha":
+        argv = _args(photos, out, "--alpha", "2", "--kfold", "0")
+    else:
+        argv = _args(photos, tmp_path / "missing" / "OUT")
+    assert main(argv) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert msg in err[-1] and err[-1].startswith("lenscal: error:")
+    assert case == "out-is-file" or not out.exists()
+    assert not _leftovers(tmp_path)
+
+
+def test_output_model_only_still_works(photos, tmp_path, capsys):
+    model = tmp_path / "m.json"
+    files = sorted(str(p) for p in photos.glob("img*.png"))[:4]
+    assert main(["calibrate", *files, "--board", "9x7", "--output", str(model), "--workers", "1",
+                 "--no-progress"]) == 0
+    assert load_model(model).camera_matrix is not None
+    assert sorted(os.listdir(tmp_path)) == ["m.json"]
