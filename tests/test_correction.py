@@ -100,6 +100,60 @@ def test_pcg_solver_falls_back_to_the_direct_solver_and_retries_later():
     assert s.fallbacks == 3 and s.factorisations == 3 and s.cg_iterations > 3
 
 
+@pytest.mark.parametrize("weighted", [False, True])
+def test_cg_on_the_jacobian_matches_a_dense_solve(weighted):
+    """The matrix-free path (the LM hands the Jacobian, CG runs on J^T (w (J p)) + damping p,
+    the preconditioner's blocks from J) solves the same damped system as the assembled one."""
+    from lenscal.correction import _EqJacobian
+    board = Board(rows=12, cols=16)
+    q = with_gaps(small_view("hard", 0.2, rng=4, board=board), board)
+    p = correction_problem(q, board, linear_solver="pcg")
+    r, J = p.residual(p.x0, True)
+    rng = np.random.default_rng(3)
+    w = rng.uniform(0.2, 1.0, r.size) if weighted else None
+    jac = _EqJacobian(J, p.solver)
+    g, d = jac.gradient(r, w)
+    Jd = J.toarray()
+    Jw = Jd if w is None else Jd * w[:, None]
+    A = Jw.T @ Jd
+    np.testing.assert_allclose(g, Jw.T @ r, rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(d, np.diag(A), rtol=1e-12)
+    np.testing.assert_allclose(jac.normal_matrix().toarray(), A, rtol=1e-12, atol=1e-12)
+    damping = 1e-3 * np.maximum(d, 1e-12)
+    b = rng.normal(size=A.shape[0])
+    x_ref = np.linalg.solve(A + np.diag(damping), b)
+    p.solver.maxit_jacobian = 2000
+    x = jac.damped_solve(damping, b)
+    assert np.linalg.norm(x - x_ref) <= 1e-6 * np.linalg.norm(x_ref)
+    assert p.solver.cg_iterations > 0 and p.solver.fallbacks == 0
+    p.solver.maxit_jacobian = 3  # CG gives up: the direct solver answers, on the assembled matrix
+    np.testing.assert_allclose(jac.damped_solve(damping, b), x_ref, rtol=0, atol=1e-8 * np.abs(x_ref).max())
+    assert p.solver.fallbacks == 1 and p.solver.factorisations == 1
+
+
+def test_matrix_free_lm_takes_the_assembled_path():
+    board = Board(rows=12, cols=16)
+    q = with_gaps(small_view("hard", 0.5, rng=4, board=board), board)
+    a = correct_points(q, board)
+    b = correct_points(q, board, matrix_free=False)
+    assert a.success and (a.status, a.iterations) == (b.status, b.iterations)
+    assert a.cg_iterations > 0 and a.factorisations <= b.factorisations  # CG may run longer on J (cheaper)
+    assert np.nanmax(np.abs(a.q_corrected - b.q_corrected)) < 1e-6
+
+
+def test_max_move_keeps_the_corners_near_the_detected_ones():
+    q = small_view("hard", 0.2, rng=7)
+    free = correct_points(q, SMALL, max_move=None)
+    assert free.success and free.moved_rms > 0.05
+    assert correct_points(q, SMALL).q_corrected == pytest.approx(free.q_corrected)  # default: far inside
+    res = correct_points(q, SMALL, max_move=0.05)
+    assert res.status == "max_move" and not res.success and "max_move=0.05" in res.message
+    assert res.moved_rms <= 0.05 and res.iterations < free.iterations
+    for bad in (0.0, -1.0, np.inf, "5", True):
+        with pytest.raises(InputError, match="max_move"):
+            correct_points(q, SMALL, max_move=bad)
+
+
 def test_blocked_band_solve_matches_lapack():
     from scipy.linalg import lapack
 
@@ -176,7 +230,11 @@ def test_full_size_view_is_corrected(sim_hard):
 def test_missing_corners_are_skipped_and_stay_missing(parametrisation):
     q = with_gaps(small_view("hard", 0.0, rng=8), SMALL)
     missing = np.isnan(q).any(1)
-    res = correct_points(q, SMALL, parametrisation=parametrisation)
+    # this view converges to a zero ~10.7 px RMS from its corners, overshooting to 12.8 px on the
+    # way: more than max_move="auto" allows (3 x the first step's 4.0 px), which stops it early
+    stopped = correct_points(q, SMALL, parametrisation=parametrisation)
+    assert stopped.status in ("atol", "max_move")
+    res = correct_points(q, SMALL, parametrisation=parametrisation, max_move=None)
     assert res.success
     assert np.array_equal(np.isnan(res.q_corrected).any(1), missing)
     assert not np.isnan(res.q_corrected[~missing]).any()

@@ -363,3 +363,94 @@ def test_atol_stops_an_exact_fit():
     assert full.nit > out.nit
     with pytest.raises(InputError, match="atol"):
         levenberg_marquardt(res, np.zeros(2), atol=-1.0)
+
+
+# --------------------------------------------------------------------------- matrix-free Jacobians
+class DenseMatrixFree:
+    """A matrix-free Jacobian (the LM's protocol) that solves with the dense J; counts its calls."""
+
+    calls = {"gradient": 0, "solve": 0, "normal": 0}
+
+    def __init__(self, J, fail=False):
+        self.J, self.shape, self.w, self.fail = np.asarray(J, float), np.shape(J), None, fail
+
+    def gradient(self, r, w):
+        DenseMatrixFree.calls["gradient"] += 1
+        self.w = np.ones(self.shape[0]) if w is None else w
+        return self.J.T @ (self.w * r), np.einsum("ij,ij,i->j", self.J, self.J, self.w)
+
+    def damped_solve(self, damping, b):
+        DenseMatrixFree.calls["solve"] += 1
+        if self.fail:
+            return None
+        return np.linalg.solve((self.J.T * self.w) @ self.J + np.diag(damping), b)
+
+    def normal_matrix(self):
+        DenseMatrixFree.calls["normal"] += 1
+        return (self.J.T * self.w) @ self.J
+
+
+def matrix_free(res, **kw):
+    def wrapped(x, jac):
+        if not jac:
+            return res(x, False)
+        r, J = res(x, True)
+        return r, DenseMatrixFree(J.toarray() if sp.issparse(J) else J, **kw)
+    return wrapped
+
+
+def _noisy_exp():
+    y = A_TRUE * np.exp(B_TRUE * T) + C_TRUE + np.random.default_rng(5).normal(0, 0.05, T.size)
+    y[[3, 17]] += 2.0  # outliers, so that robust weights matter
+
+    def res(x, jac):
+        a, b, c = x
+        e = np.exp(b * T)
+        r = a * e + c - y
+        return (r, np.column_stack([e, a * T * e, np.ones_like(T)])) if jac else r
+    return res
+
+
+@pytest.mark.parametrize("problem, x0, kw", [
+    (rosenbrock, [-1.2, 1.0], dict(max_iter=200)),
+    (rosenbrock, [-1.2, 1.0], dict(max_iter=3)),                       # max_iter
+    (rosenbrock, [1.0, 1.0], {}),                                       # gtol at the start
+    (exp_fit, [1.0, 0.0, 0.0], dict(max_iter=200)),
+    (exp_fit, [1.0, 0.0, 0.0], dict(atol=1e-6, gtol=0, ftol=0, xtol=0)),  # atol
+    (extended_rosenbrock(20, sparse=True)[0], extended_rosenbrock(20)[1], dict(max_iter=200)),
+    (_noisy_exp(), [1.0, 0.0, 0.0], dict(loss="huber", f_scale=0.1)),   # weights
+    (_noisy_exp(), [1.0, 0.0, 0.0], dict(loss="cauchy", f_scale=0.1, lambda0=1e-2)),
+])
+def test_matrix_free_jacobian_takes_the_assembled_path(problem, x0, kw):
+    """The same LM path (iterates, stops, statuses, counts) whether the LM assembles J^T W J or
+    the Jacobian object solves the damped system itself."""
+    ref = levenberg_marquardt(problem, x0, **kw)
+    out = levenberg_marquardt(matrix_free(problem), x0, **kw)
+    assert (out.status, out.success, out.nit, out.nfev) == (ref.status, ref.success, ref.nit, ref.nfev)
+    np.testing.assert_allclose(out.x, ref.x, rtol=1e-12, atol=1e-12)
+    assert out.cost == pytest.approx(ref.cost, rel=1e-9, abs=1e-24)
+    assert out.gradient_norm == pytest.approx(ref.gradient_norm, rel=1e-6, abs=1e-12)
+    A_ref = ref.normal_matrix.toarray() if sp.issparse(ref.normal_matrix) else ref.normal_matrix
+    np.testing.assert_allclose(out.normal_matrix, A_ref, rtol=1e-12, atol=1e-12)
+
+
+def test_matrix_free_jacobian_is_never_assembled_by_the_lm():
+    DenseMatrixFree.calls.update(gradient=0, solve=0, normal=0)
+    used = []
+    out = levenberg_marquardt(matrix_free(rosenbrock), [-1.2, 1.0], return_normal=False,
+                              linear_solver=lambda A, b: used.append(1))
+    assert out.success and out.normal_matrix is None
+    assert not used  # linear_solver is for assembled systems only
+    assert DenseMatrixFree.calls["normal"] == 0
+    # one gradient per accepted point (the start and every accepted step), one solve per trial
+    assert DenseMatrixFree.calls["solve"] == out.nit and 1 < DenseMatrixFree.calls["gradient"] <= out.nit + 1
+    # default: the normal matrix is assembled once, at the end
+    out = levenberg_marquardt(matrix_free(rosenbrock), [-1.2, 1.0])
+    assert DenseMatrixFree.calls["normal"] == 1 and out.normal_matrix.shape == (2, 2)
+
+
+def test_matrix_free_solver_failure_is_reported_as_singular():
+    ref = levenberg_marquardt(rosenbrock, [-1.2, 1.0], linear_solver=lambda A, b: None)
+    out = levenberg_marquardt(matrix_free(rosenbrock, fail=True), [-1.2, 1.0])
+    assert (out.status, out.nit, out.nfev) == (ref.status, ref.nit, ref.nfev) == ("singular", ref.nit, 1)
+    np.testing.assert_array_equal(out.x, [-1.2, 1.0])

@@ -53,9 +53,48 @@ offsets, lambda0=1e-4      4.5 it, 2.78 px    4.7 it, 2.19 px    7.0 it, 7.59 px
 row moves corners by up to 26 px at sigma 0.5. Re-measured with the CG solver, the default for
 the offsets rows: every entry unchanged, and ``linear_solver="banded"`` gives the same field
 errors to 4 digits.) The zero set of eq. 12 is not a point (see
-below), so each setting stops at a slightly different zero. Known limit: with 1 px noise (2 px
-at 70 deg tilt, the simulator's rule) a strongly foreshortened view can still wander to a far
-zero (tens of px, ``moved_rms`` shows it) in every setting tried.
+below), so each setting stops at a slightly different zero. Measured before the ``max_move``
+rule below (``max_move=None``): a few views wander to a far zero (tens of px up to 150 px RMS,
+``moved_rms`` shows it) in every setting tried, mostly with 1 px noise (2 px at 70 deg tilt,
+the simulator's rule), but also at sigma 0 and 0.5 for some seeds.
+
+Stopping before the corners wander (``max_move``; our rule, not the paper's)
+----------------------------------------------------------------------------
+The paper relies on the LM to end "in a local minimum closer to initial searching points"
+(section 3.4); it gives no stopping rule. Left alone (``max_move=None``), the LM on a wandering
+view slides along a flat valley of eq. 12 for up to ``max_iter`` iterations, 50-150 px from the
+detected corners, and that view's pairs bias MLDC step 2. ``correct_points`` therefore stops,
+with status ``"max_move"`` (``success`` False, the result still usable), at the last accepted
+iterate whose corners are within ``max_move`` px RMS of the detected ones; the default
+``max_move="auto"`` takes ``max(5 px, 3 x the RMS corner motion of the first accepted LM
+step)``. The first step (damped Gauss-Newton from the detected corners) measures how far the
+nearest zero of the linearised eq. 12 is: converging views end at 1.1-3.0 times that distance
+(measured on every view of ``simulate("hard", sigma, rng=0..4)``, sigma 0 and 1), wandering
+ones at 3.6-100 times; the 5 px floor keeps views whose first step is short but whose nearest
+zero is a few px away (noise-free views with strong distortion move up to ~3 px). A number
+sets a fixed bound in px; ``None`` lets the LM run as the paper writes it. Known limit: a view
+that overshoots on its way to a genuine zero (``tests/test_correction.py``: an 8x10 board with a
+missing row converges 10.7 px away after reaching 12.8 px; its first step is 4 px) is stopped
+early too.
+
+``mldc`` field error (RMS px, :func:`lenscal.evaluate.field_error` against
+``sim.camera.distortion``) on ``simulate("hard", sigma, rng=seed)``, seeds 0-6, per seed:
+
+=====  ==============================================  =============================================
+sigma  ``max_move=None`` (the LM as the paper)         ``max_move="auto"`` (default)
+=====  ==============================================  =============================================
+0      2.17 2.83 1.82 11.95 1.49 1.48 1.64; mean 3.34  2.17 2.83 1.82 1.97 1.49 1.48 1.64; mean 1.91
+0.5    2.15 2.81 1.66 4.25 16.40 1.43 1.64; mean 4.33  2.15 2.81 1.66 1.89 1.43 1.37 1.64; mean 1.85
+1.0    3.06 2.11 8.66 4.01 5.44 7.31 10.62; mean 5.89  2.12 2.96 1.39 1.89 1.50 2.14 2.79; mean 2.11
+=====  ==============================================  =============================================
+
+Equal where no view wanders (the rule never triggers there), better where one does, except
+sigma 1 seed 1 (2.11 -> 2.96 px: its wandering view happened to help). Also measured at sigma 1
+(mean over seeds 0-6): a fixed ``max_move`` of 3 px (seeds 0-4) 2.67, 5 px 2.03, 8 px 2.24;
+3 x the first step alone 2.06 (but it also stops converging views at sigma 0, changing their
+results slightly), 4 x 2.64; an iteration cap ``max_iter=20`` (seeds 0-2) 3.02 px against 4.61
+for 100, worse than 100 on seed 0 (3.42 against 3.06). The default costs one corner unpacking
+per LM iteration (~0.1 ms).
 
 Speed
 -----
@@ -87,28 +126,41 @@ along a row) and eliminates the border by a dense Schur complement; the border's
 solve runs blockwise with level-3 BLAS (:func:`_band_upper_solve_t`; ``dtbtrs`` treats the 56
 right-hand sides one by one and took longer than the factorisation). Per solve, CPU, on an
 idle machine: ~5 ms ``dpbtrf`` + ~3 ms border (was ~7 ms with ``dtbtrs``) + ~1 ms scatter; CG
-~2 ms. The rest of an LM iteration is the normal matrix built by :mod:`lenscal.lm` (scipy
-``J^T J``, conversions and the damping: ~4 ms) and the Jacobian (~2 ms).
+~2 ms.
 
-Measured per view (``simulate("hard", sigma, rng=123)``, 15 views, one BLAS thread, CPU time
-on an idle machine, mean (max), ``python benchmarks/bench_correction.py``; "before" is the
-direct solver with ``dtbtrs`` for the border, as this module was):
+Matrix-free LM (the default, ``matrix_free=True``). :func:`correct_points` hands the LM a
+matrix-free Jacobian (:class:`_EqJacobian`, the protocol of :mod:`lenscal.lm`): the LM never
+forms ``J^T J`` (scipy's sparse product, conversions and the damping were ~4.4 ms of the ~10 ms
+of an LM iteration); CG runs on ``J`` itself, ``J^T (J p) + lambda D p`` (~0.05 ms against
+~0.14 ms for the product with the assembled ``J^T J``), the preconditioner's 2x2 corner blocks
+and dense line block come from ``J`` (a bincount of the column pairs' products and a sparse
+product of the 136 line columns, ~1 ms), and only a fallback to the direct solver assembles the
+matrix. The steps are the same to CG's tolerance: the same LM path, the corrected corners within
+1e-5 px of the assembled path's on converging views. As a CG iteration is now ~1% of a direct
+solve, CG may take up to 200 iterations on ``J`` (``maxit_jacobian``; 50 on an assembled matrix),
+which removes most fallbacks on the hard views. ``matrix_free=False`` restores the assembled
+path. ``normal_matrix`` of the LM result is not needed here and not formed
+(``return_normal=False``).
 
-=====  =============  =============  =====================  ===================
-sigma  LM iterations  before         ``"banded"`` now       default (CG) now
-=====  =============  =============  =====================  ===================
-0      7.3            ~180 ms        128 (170) ms           74 (104) ms
-0.5    7.5            ~180 ms        133 (170) ms           74 (101) ms
-1.0    20.6           ~440 ms        348 (1639) ms          251 (1548) ms
-=====  =============  =============  =====================  ===================
+Measured per view (``simulate("hard", sigma, rng=123)``, 15 views, one BLAS thread, CPU time,
+mean (max), ``OPENBLAS_NUM_THREADS=1 python benchmarks/bench_correction.py``, on a machine shared
+with other jobs, so +-10%; "before" is the direct solver with ``dtbtrs`` for the border, as this
+module once was; "assembled" is CG on the LM's ``J^T J``, the default before the matrix-free hook):
 
-At sigma 1, 2 of the 15 views wander (59 and 100 LM iterations, ~0.7 and ~1.5 s, mostly
-direct solves: CG needs 30-200 iterations there); without them the mean is ~100 ms. Of the
-~10 ms of a CG iteration of the LM, ~4.4 ms is :mod:`lenscal.lm` forming ``J^T J`` and adding
-the damping; CG could run on ``J`` itself (``J^T (J p)``: 0.05 ms against 0.11 ms for the
-product with ``J^T J``, and the preconditioner's blocks from ``J`` in ~1 ms), ~4 ms an LM
-iteration, if the LM let a linear solver see ``J`` and ``lambda D`` instead of the assembled
-matrix. OpenBLAS's threads hurt badly on a loaded machine (3x more CPU time in our runs):
+=====  ==========  ========  ===============  ================  ===============  ===============
+sigma  LM it       before    ``"banded"``     assembled         matrix-free,     default
+       (None)                (None)           (None)            ``None``         (``"auto"``)
+=====  ==========  ========  ===============  ================  ===============  ===============
+0      7.3         ~180 ms   140 (179) ms     85 (116) ms       47 (62) ms       47 (65) ms
+0.5    7.5         ~180 ms   135 (180) ms     80 (110) ms       43 (59) ms       51 (75) ms
+1.0    20.6        ~440 ms   318 (1506) ms    257 (1553) ms     174 (1198) ms    56 (94) ms
+=====  ==========  ========  ===============  ================  ===============  ===============
+
+(``None`` = ``max_move=None``; mean over the three sigmas: 198, 141, 88 and 51 ms. A second run
+of the benchmark gave 43 (59), 47 (64) and 67 (107) ms for the default: the load varies.) With the
+default, 4 of the 15 views at sigma 1 stop on ``max_move`` (7.7 LM iterations on average, 12 at
+most); without it 2 views take 59 and 100 iterations. OpenBLAS's threads hurt badly on a loaded
+machine (3x more CPU time in our runs):
 :func:`correct_points` therefore limits BLAS to one thread while it solves (through the
 optional package ``threadpoolctl`` when installed; else set ``OPENBLAS_NUM_THREADS=1``).
 Reusing a factorisation as a CG preconditioner for the next LM iterations does not pay: the
@@ -165,6 +217,7 @@ __all__ = ["CorrectionResult", "correct_points", "correction_problem", "Correcti
 PARAMETRISATIONS = ("offsets", "points")
 LINEAR_SOLVERS = ("auto", "pcg", "banded")
 _MIN_SIN = 1e-2  # a corner whose two lines cross at less than ~0.6 deg is kept as a free point
+_MOVE_PX, _MOVE_FACTOR = 5.0, 3.0  # max_move="auto": max(5 px, 3 x the first step's RMS motion)
 
 
 @dataclass(frozen=True)
@@ -175,7 +228,9 @@ class CorrectionResult:
     ``[theta, d]`` of every board line (rows then columns, as :meth:`Board.lines`; NaN for lines
     with < 2 corners), ``cos(theta) u + sin(theta) v + d = 0``. ``cost`` = 0.5*J_CP at the end
     (the LM's convention; ``initial_cost`` at the start); ``success``/``status``/``message``/
-    ``iterations`` from the LM, status ``"atol"`` when every residual fell below ``atol``.
+    ``iterations`` from the LM, status ``"atol"`` when every residual fell below ``atol``,
+    ``"max_move"`` (success False) when stopped by ``max_move`` before the corners left the
+    neighbourhood of the detected ones.
     ``moved_rms`` = RMS distance (px) corrected vs input; ``line_rms`` / ``line_max`` = RMS / largest
     point-to-line distance (px) and ``cross_ratio_rms`` / ``cross_ratio_max`` of CR - CR_template
     at the end; ``factorisations`` of the normal matrix by the direct solver (0 when CG did every
@@ -375,16 +430,16 @@ class _BlockPCGSolver:
     the direct solver's factorisations.
     """
 
-    def __init__(self, n, line_vars, direct, *, rtol=1e-10, maxit=50):
+    def __init__(self, n, line_vars, direct, *, rtol=1e-10, maxit=50, maxit_jacobian=200):
         self.n = int(n)
         self.line_vars = np.asarray(line_vars, dtype=np.intp)
         self.direct = direct
-        self.rtol, self.maxit = float(rtol), int(maxit)
+        self.rtol, self.maxit, self.maxit_jacobian = float(rtol), int(maxit), int(maxit_jacobian)
         self.cg_iterations = 0
         self.fallbacks = 0
         self._skip = 0  # direct solves to do before trying CG again
         self._backoff = 1
-        self._pattern = None
+        self._pattern = self._jpattern = None
         is_line = np.zeros(self.n // 2, bool)
         is_line[self.line_vars // 2] = True
         self._line_pair = is_line
@@ -416,10 +471,16 @@ class _BlockPCGSolver:
         self._pattern = (A.indptr.copy(), A.indices.copy(), blocks, np.nonzero(ll)[0],
                          loc[row[ll]] * nl + loc[col[ll]])
 
-    def __call__(self, A, b):
-        b = np.asarray(b, float)
+    def _try_cg(self):
+        """False (and count a skipped attempt) while backing off after a CG failure."""
         if self._skip or not self._usable:
             self._skip = max(self._skip - 1, 0)
+            return False
+        return True
+
+    def __call__(self, A, b):
+        b = np.asarray(b, float)
+        if not self._try_cg():
             return self._fallback(A, b)
         A = A.tocsc() if sp.issparse(A) else sp.csc_matrix(A)
         if not A.has_sorted_indices:
@@ -431,14 +492,42 @@ class _BlockPCGSolver:
         _, _, blocks, ll_pos, ll_flat = p
         data = np.append(A.data, 0.0)
         a, c, e = data[blocks]
-        det = a * e - c * c
-        ok = self._line_pair | ((a > 0) & (det > 0))
         nl = self.line_vars.size
         E = np.zeros(nl * nl)
         E[ll_flat] = data[ll_pos]
-        E_cho, info = lapack.dpotrf(E.reshape(nl, nl), lower=0, clean=0, overwrite_a=1)
+        At = A.T  # CSR view of the same (symmetric) data: a faster product than CSC
+        return self._cg(lambda d: At @ d, a, c, e, E.reshape(nl, nl), b, lambda: self._fallback(A, b),
+                        self.maxit)
+
+    def solve_jacobian(self, jac, damping, b):
+        """``(J^T W J + diag(damping)) x = b`` by CG on ``J`` itself (``jac``: a
+        :class:`_EqJacobian`): ``J^T (w (J p)) + damping p`` per iteration, the preconditioner's
+        blocks from ``J`` (cached per Jacobian); the fallback assembles the matrix."""
+        b = np.asarray(b, float)
+        damping = np.asarray(damping, float)
+        fallback = lambda: self._fallback(jac.damped_normal(damping), b)
+        if not self._try_cg():
+            return fallback()
+        a, c, e, E = jac.blocks(self)
+        lv = self.line_vars
+        E = E + np.diag(damping[lv])
+        a, e = a + damping[0::2], e + damping[1::2]
+        J, Jt, w = jac.J, jac.Jt, jac.w
+        if w is None:
+            matvec = lambda d: Jt @ (J @ d) + damping * d
+        else:
+            matvec = lambda d: Jt @ (w * (J @ d)) + damping * d
+        return self._cg(matvec, a, c, e, E, b, fallback, self.maxit_jacobian)
+
+    def _cg(self, matvec, a, c, e, E, b, fallback, maxit):
+        """PCG with the preconditioner of the 2x2 pair blocks ``[[a, c], [c, e]]`` (line pairs'
+        entries ignored) and the dense line block ``E`` (overwritten); ``fallback()`` when CG
+        fails or would converge too slowly."""
+        det = a * e - c * c
+        ok = self._line_pair | ((a > 0) & (det > 0))
+        E_cho, info = lapack.dpotrf(E, lower=0, clean=0, overwrite_a=1)
         if info != 0 or not ok.all():
-            return self._fallback(A, b)
+            return fallback()
         det = np.where(self._line_pair, 1.0, det)
         i00, i01, i11 = e / det, -c / det, a / det  # the 2x2 inverses (line pairs: overwritten)
         lv = self.line_vars
@@ -454,21 +543,20 @@ class _BlockPCGSolver:
             z[lv] = lapack.dpotrs(E_cho, r[lv], lower=0)[0]
             return z
 
-        At = A.T  # CSR view of the same (symmetric) data: a faster product than CSC
         x = np.zeros(self.n)
         r = b.copy()
         d = precondition(r).copy()
         rz = float(r @ d)
         rz0 = rz
         if not rz0 > 0:  # b = 0 (or an indefinite preconditioner: let the direct solver judge)
-            return x if rz0 == 0 and not b.any() else self._fallback(A, b)
+            return x if rz0 == 0 and not b.any() else fallback()
         stop = self.rtol * np.sqrt(rz0)
-        for it in range(1, self.maxit + 1):
-            if it == max(self.maxit // 3, 5):
+        for it in range(1, maxit + 1):
+            if it == max(maxit // 3, 5):
                 ratio = rz / rz0
-                if not 0 < ratio < 1 or np.log(self.rtol) * it / (0.5 * np.log(ratio)) > self.maxit:
+                if not 0 < ratio < 1 or np.log(self.rtol) * it / (0.5 * np.log(ratio)) > maxit:
                     break  # at the rate seen so far CG would not converge within maxit: go direct now
-            Ad = At @ d
+            Ad = matvec(d)
             dAd = float(d @ Ad)
             if not dAd > 0:
                 break
@@ -480,7 +568,7 @@ class _BlockPCGSolver:
             if np.sqrt(abs(rz_new)) <= stop:
                 self.cg_iterations += it
                 self._backoff = 1
-                return x if np.all(np.isfinite(x)) else self._fallback(A, b)
+                return x if np.all(np.isfinite(x)) else fallback()
             d *= rz_new / rz
             d += zr
             rz = rz_new
@@ -489,11 +577,94 @@ class _BlockPCGSolver:
         # 1, 2, 4, 8 direct solves while it keeps failing
         self._skip = self._backoff
         self._backoff = min(2 * self._backoff, 8)
-        return self._fallback(A, b)
+        return fallback()
+
+    def _plan_jacobian(self, J):
+        """Positions in a CSR ``J``'s data of what the preconditioner needs: the products of the
+        two columns of each pair within a row, and the line columns as a CSR sub-matrix."""
+        n = self.n
+        rows = np.repeat(np.arange(J.shape[0], dtype=np.int64), np.diff(J.indptr))
+        cols = J.indices.astype(np.int64)
+        key = rows * n + cols
+        order = np.argsort(key, kind="stable")
+        skey = key[order]
+        even = np.nonzero(cols % 2 == 0)[0]
+        k = key[even] + 1
+        i = np.minimum(np.searchsorted(skey, k), skey.size - 1)
+        hit = skey[i] == k
+        ev, od = even[hit], order[i[hit]]
+        nl = self.line_vars.size
+        loc = np.full(n, -1, dtype=np.int64)
+        loc[self.line_vars] = np.arange(nl)
+        lpos = np.nonzero(loc[cols] >= 0)[0]
+        lptr = np.concatenate([[0], np.cumsum(np.bincount(rows[lpos], minlength=J.shape[0]))])
+        self._jpattern = (J.indptr.copy(), J.indices.copy(), rows, ev, od, cols[ev] // 2,
+                          lpos, loc[cols[lpos]].astype(np.int32), lptr.astype(np.int32))
+
+    def jacobian_blocks(self, J, w, dA):
+        """``(a, c, e, E)`` of ``J^T W J`` for :meth:`solve_jacobian`; ``dA`` its diagonal."""
+        p = self._jpattern
+        if p is None or not (np.array_equal(p[0], J.indptr) and np.array_equal(p[1], J.indices)):
+            self._plan_jacobian(J)
+            p = self._jpattern
+        _, _, rows, ev, od, pair, lpos, lcol, lptr = p
+        prod = J.data[ev] * J.data[od]
+        if w is not None:
+            prod = prod * w[rows[ev]]
+        c = np.bincount(pair, prod, minlength=self.n // 2)
+        nl = self.line_vars.size
+        JL = sp.csr_matrix((J.data[lpos], lcol, lptr), shape=(J.shape[0], nl))
+        JLw = JL if w is None else sp.diags(w) @ JL
+        E = np.asarray((JLw.T @ JL).todense())
+        return dA[0::2], c, dA[1::2], E
 
     def _fallback(self, A, b):
         self.fallbacks += 1
         return self.direct(A, b)
+
+
+class _EqJacobian:
+    """Eq. 12's Jacobian (CSR) as a matrix-free Jacobian for :func:`lenscal.lm.levenberg_marquardt`
+    (see its module docstring): ``gradient``, ``damped_solve`` by :meth:`_BlockPCGSolver.solve_jacobian`
+    (CG on ``J``, never forming ``J^T J`` unless CG falls back to the direct solver), and
+    ``normal_matrix``."""
+
+    def __init__(self, J, solver):
+        self.J, self.solver = J, solver
+        self.shape = J.shape
+        self.Jt = J.T.tocsr()
+        self.w = None
+        self._blocks = self._normal = None
+
+    def gradient(self, r, w):
+        self.w = None if w is None else np.asarray(w, float)
+        self._blocks = self._normal = None
+        J = self.J
+        sq = J.data * J.data
+        if self.w is None:
+            g = self.Jt @ r
+        else:
+            g = self.Jt @ (self.w * r)
+            sq = sq * np.repeat(self.w, np.diff(J.indptr))
+        self._diag = np.bincount(J.indices, sq, minlength=J.shape[1])
+        return g, self._diag
+
+    def blocks(self, solver):
+        if self._blocks is None:
+            self._blocks = solver.jacobian_blocks(self.J, self.w, self._diag)
+        return self._blocks
+
+    def normal_matrix(self):
+        if self._normal is None:
+            Jt = self.Jt if self.w is None else (self.J.T @ sp.diags(self.w)).tocsr()
+            self._normal = (Jt @ self.J).tocsc()
+        return self._normal
+
+    def damped_normal(self, damping):
+        return (self.normal_matrix() + sp.diags(damping)).tocsc()
+
+    def damped_solve(self, damping, b):
+        return self.solver.solve_jacobian(self, damping, b)
 
 
 def _check_inputs(q_distorted, board):
@@ -742,7 +913,7 @@ class _Converged(Exception):
 
 def correct_points(q_distorted, board: Board, *, max_iter=100, atol=1e-7, lambda0=1.0,
                    parametrisation="offsets", blas_threads=1, gtol=1e-10, ftol=1e-12,
-                   xtol=1e-12, linear_solver="auto") -> CorrectionResult:
+                   xtol=1e-12, linear_solver="auto", matrix_free=True, max_move="auto") -> CorrectionResult:
     """MLDC step 1, eq. 12: corners of one view -> corrected corners (see the module docstring).
 
     ``q_distorted`` (rows*cols, 2) detected pixels, row-major over ``board``, NaN = not detected.
@@ -755,6 +926,11 @@ def correct_points(q_distorted, board: Board, *, max_iter=100, atol=1e-7, lambda
     same LM path, to ~1e-5 px, CG in about half the time). ``blas_threads`` limits the BLAS
     threads while solving (default 1: far faster on a busy machine, see the module docstring;
     ``None`` leaves them alone; needs the optional package ``threadpoolctl``, else ignored).
+    ``max_move`` (ours, not the paper's; see the module docstring): stop, status ``"max_move"``,
+    at the last accepted iterate before the corners move more than this many px RMS from
+    ``q_distorted``; ``"auto"`` (default) = max(5 px, 3 x the first accepted step's RMS motion),
+    ``None`` = no such stop. ``matrix_free`` (default True): with the CG solver, the LM hands
+    ``J`` to CG instead of forming ``J^T J`` (same steps, about half the time).
     Non-convergence is reported in the result (``success``, ``status``), not raised. Raises
     InputError for a bad shape, infinite values, a view with no corners, or bad options.
     """
@@ -765,6 +941,10 @@ def correct_points(q_distorted, board: Board, *, max_iter=100, atol=1e-7, lambda
         if isinstance(v, bool) or not isinstance(v, (int, float, np.integer, np.floating)) or not (
                 np.isfinite(v) and v >= 0):
             raise InputError(f"`{name}` must be a non-negative number, got {v!r}")
+    if not (max_move is None or (isinstance(max_move, str) and max_move == "auto")) and (
+            isinstance(max_move, (bool, str)) or not isinstance(max_move, (int, float, np.integer, np.floating))
+            or not (np.isfinite(max_move) and max_move > 0)):
+        raise InputError(f"`max_move` must be 'auto', None or a finite number > 0 (px), got {max_move!r}")
     prob = correction_problem(q_distorted, board, parametrisation=parametrisation,
                               linear_solver=linear_solver)
     q_in = np.asarray(q_distorted, dtype=float)
@@ -779,29 +959,51 @@ def correct_points(q_distorted, board: Board, *, max_iter=100, atol=1e-7, lambda
     else:
         last = {}
 
+        wrap = bool(matrix_free) and isinstance(prob.solver, _BlockPCGSolver)
+
         def residual(x, jac):
             out = prob.residual(x, jac)
             if jac:
                 last["x"], last["r"] = x, out[0]
+                if wrap:  # CG on J itself: the LM never forms J^T J
+                    return out[0], _EqJacobian(out[1], prob.solver)
             return out
+
+        ok_in = np.isfinite(q_in).all(1)
+        prev = dict(x=prob.x0, r=r0, cost=initial_cost, nit=0)
 
         def callback(x, cost, nit):
             # the LM evaluates (r, J) at every accepted x just before calling back
             r = last["r"] if last.get("x") is x else prob.residual(x, False)
             if np.abs(r).max() <= atol:
-                last.update(x_done=x.copy(), r_done=r, cost_done=cost, nit_done=nit)
+                last.update(x_done=x.copy(), r_done=r, cost_done=cost, nit_done=nit, why="atol")
                 raise _Converged
+            if max_move is not None:
+                qx, _ = prob.unpack(x)
+                mv = float(np.sqrt(np.mean(np.sum((qx[ok_in] - q_in[ok_in]) ** 2, 1))))
+                if "bound" not in prev:  # the first accepted step sets the scale of the nearest zero
+                    prev["bound"] = max(_MOVE_PX, _MOVE_FACTOR * mv) if isinstance(max_move, str) else float(max_move)
+                if mv > prev["bound"]:  # leaving the neighbourhood of the detected corners: keep the last inside
+                    last.update(x_done=prev["x"], r_done=prev["r"], cost_done=prev["cost"],
+                                nit_done=prev["nit"], why="max_move")
+                    raise _Converged
+                prev.update(x=x.copy(), r=r, cost=cost, nit=nit)
 
         try:
             with _blas_threads(blas_threads):
                 res = levenberg_marquardt(residual, prob.x0, max_iter=int(max_iter), lambda0=float(lambda0),
                                           gtol=gtol, ftol=ftol, xtol=xtol, linear_solver=prob.solver,
-                                          callback=callback)
+                                          callback=callback, return_normal=False)
             x, r, cost, n_iter = res.x, res.residual, float(res.cost), int(res.nit)
             status, message, success = res.status, res.message, bool(res.success)
         except _Converged:
             x, r, cost, n_iter = last["x_done"], last["r_done"], float(last["cost_done"]), int(last["nit_done"])
-            status, message, success = "atol", f"every residual below atol={atol:g}", True
+            if last["why"] == "atol":
+                status, message, success = "atol", f"every residual below atol={atol:g}", True
+            else:
+                status, success = "max_move", False
+                message = (f"stopped before the corners moved more than {prev['bound']:.3g} px RMS "
+                           f"(max_move={max_move!r})")
     qc, lines = prob.unpack(x)
     rd, rc = r[:prob.n_dist], r[prob.n_dist:]
     ok = np.isfinite(q_in).all(1)

@@ -7,6 +7,23 @@ a dense (M, P) array or a scipy.sparse matrix. The step solves
 or per group of ``loss_group`` residuals, e.g. 2 for the two coordinates of an image point).
 Damping follows Nielsen's gain-ratio rule. Stops on: gradient (``gtol``), relative cost decrease
 (``ftol``), relative step (``xtol``), or ``max_iter``; the result says which.
+
+Matrix-free Jacobians. ``J`` may also be an object that solves the damped normal equations
+itself, without the LM ever assembling ``J^T W J`` (e.g. conjugate gradients on ``J``): it has
+``shape`` and the methods
+
+- ``gradient(r, w) -> (g, d)``: ``g = J^T W r`` and ``d = diag(J^T W J)`` (for Moré's scaling),
+  with ``w`` the per-residual weights or None (unit weights); the object keeps ``w`` for the
+  solves that follow;
+- ``damped_solve(damping, b) -> x or None``: the solution of ``(J^T W J + diag(damping)) x = b``
+  (``damping`` = ``lambda D``, a vector), None when the system cannot be solved (the LM then
+  raises its damping, as for a failed ``linear_solver``);
+- ``normal_matrix() -> J^T W J``: only called for :attr:`LMResult.normal_matrix` at the end, and
+  not at all with ``return_normal=False``.
+
+Such a Jacobian is recognised by its ``damped_solve`` method; ``linear_solver`` is then unused.
+Every other Jacobian (arrays, scipy.sparse matrices, objects with ``normal(r, w)`` such as
+:class:`BlockJacobian`) goes through the assembled normal equations exactly as before.
 """
 from __future__ import annotations
 
@@ -29,7 +46,8 @@ class LMResult:
     """Outcome of :func:`levenberg_marquardt`.
 
     ``cost`` = 0.5 * sum(rho(r^2)) at ``x``; ``status`` one of "gtol", "ftol", "xtol", "atol" (success),
-    "max_iter", "singular", "stalled" (failure); ``normal_matrix`` = J^T W J at ``x``.
+    "max_iter", "singular", "stalled" (failure); ``normal_matrix`` = J^T W J at ``x`` (None for a
+    matrix-free Jacobian run with ``return_normal=False``).
     """
 
     x: np.ndarray
@@ -40,7 +58,7 @@ class LMResult:
     nit: int
     nfev: int
     residual: np.ndarray
-    normal_matrix: np.ndarray | sp.spmatrix
+    normal_matrix: np.ndarray | sp.spmatrix | None
     gradient_norm: float
 
 
@@ -158,6 +176,19 @@ def _normal(J, r, w):
     return JtW @ J, JtW @ r
 
 
+def _is_matrix_free(J):
+    return callable(getattr(J, "damped_solve", None))
+
+
+def _prepare(J, r, w):
+    """``(A, g, diag(A))``; ``A`` is None for a matrix-free Jacobian (see the module docstring)."""
+    if _is_matrix_free(J):
+        g, d = J.gradient(r, w)
+        return None, np.asarray(g, dtype=float), np.asarray(d, dtype=float)
+    A, g = _normal(J, r, w)
+    return A, g, _diag(A)
+
+
 def _diag(A):
     return A.diagonal() if sp.issparse(A) else np.diag(A).copy()
 
@@ -183,7 +214,7 @@ def _check_int(v, name, lo):
 
 def levenberg_marquardt(residual, x0, *, loss="linear", f_scale=1.0, loss_group=1, max_iter=100,
                         ftol=1e-12, xtol=1e-12, gtol=1e-10, atol=0.0, lambda0=1e-4, linear_solver=None,
-                        callback=None, trace=None) -> LMResult:
+                        callback=None, trace=None, return_normal=True) -> LMResult:
     """Minimise ``0.5 * sum(rho(r(x)^2))`` by Levenberg-Marquardt (see the module docstring).
 
     ``linear_solver(A, b) -> x or None`` replaces :func:`solve_normal` (e.g. a Schur complement).
@@ -191,6 +222,9 @@ def levenberg_marquardt(residual, x0, *, loss="linear", f_scale=1.0, loss_group=
     value: an exact fit, where relative criteria would go on polishing a zero-residual problem.
     ``callback(x, cost, nit)`` is called after every accepted step; ``trace`` (a list) receives
     ``(iteration, cost, trial cost, lambda, gain ratio)`` for every trial step.
+    ``J`` may be matrix-free (see the module docstring): the LM then calls its ``gradient`` and
+    ``damped_solve`` instead of forming ``J^T W J``; ``return_normal=False`` skips assembling the
+    result's ``normal_matrix`` for it (None), which nothing else needs.
     """
     if not isinstance(loss, str) or loss not in LOSSES:
         raise InputError(f"unknown loss {loss!r}; expected one of {', '.join(LOSSES)}")
@@ -217,8 +251,8 @@ def levenberg_marquardt(residual, x0, *, loss="linear", f_scale=1.0, loss_group=
     if len(r) % loss_group:
         raise InputError(f"`loss_group`={loss_group} does not divide the number of residuals {len(r)}")
     cost, w = _cost_weights(r, loss, f_scale, loss_group)
-    A, g = _normal(J, r, w)
-    D = np.maximum(_diag(A), 1e-12)
+    A, g, dA = _prepare(J, r, w)
+    D = np.maximum(dA, 1e-12)
     lam = lambda0
     nu = 2.0
     status, message = "max_iter", f"stopped after max_iter={max_iter} iterations"
@@ -231,7 +265,7 @@ def levenberg_marquardt(residual, x0, *, loss="linear", f_scale=1.0, loss_group=
         if gnorm <= gtol * max(1.0, np.sqrt(2 * cost)):
             status, message, nit = "gtol", "gradient below gtol", nit - 1
             break
-        dx = solve(_add_diag(A, lam * D), -g)
+        dx = J.damped_solve(lam * D, -g) if A is None else solve(_add_diag(A, lam * D), -g)
         if dx is None:
             lam *= nu
             nu *= 2
@@ -254,8 +288,8 @@ def levenberg_marquardt(residual, x0, *, loss="linear", f_scale=1.0, loss_group=
             r, J = residual(x, True)
             nfev += 1
             cost, w = _cost_weights(r, loss, f_scale, loss_group)
-            A, g = _normal(J, r, w)
-            D = np.maximum(D, _diag(A))
+            A, g, dA = _prepare(J, r, w)
+            D = np.maximum(D, dA)
             lam *= max(1 / 30, 1 - (2 * gain - 1) ** 3)
             nu = 2.0
             if callback is not None:
@@ -290,5 +324,7 @@ def levenberg_marquardt(residual, x0, *, loss="linear", f_scale=1.0, loss_group=
                 break
     gnorm = float(np.max(np.abs(g) / np.sqrt(D))) if g.size else 0.0
     success = status in ("gtol", "ftol", "xtol", "atol")
+    if A is None and return_normal:
+        A = J.normal_matrix()
     return LMResult(x=x, cost=cost, success=success, status=status, message=message, nit=nit,
                     nfev=nfev, residual=r, normal_matrix=A, gradient_norm=gnorm)

@@ -247,18 +247,22 @@ def _fit_summary(fit) -> dict:
 
 
 def mldc(obs: Observations, *, model="polynomial", radial=2, tangential=True, prism=False, fix_centre=False,
-         scale="auto", max_iter=200, correction_max_iter=100) -> Calibration:
+         scale="auto", max_iter=200, correction_max_iter=100, correction_max_move="auto") -> Calibration:
     """The paper's MLDC exactly: eq. 12 per view, eq. 15 (centre at the image centre), eq. 16 LM
-    over coefficients and centre on all views' pairs, then Zhang on the undistorted corners."""
+    over coefficients and centre on all views' pairs, then Zhang on the undistorted corners.
+    ``correction_max_move`` is eq. 12's stopping rule for corners that wander along its flat
+    valley (see :func:`lenscal.correction.correct_points`; ours: the paper only asks for the zero
+    nearest to the detected corners; None = run the LM to its end)."""
     from .correction import correct_points
     t0 = time.perf_counter()
     options = dict(model=model, radial=radial, tangential=tangential, prism=prism, fix_centre=fix_centre,
-                   scale=scale, max_iter=max_iter, correction_max_iter=correction_max_iter)
+                   scale=scale, max_iter=max_iter, correction_max_iter=correction_max_iter,
+                   correction_max_move=correction_max_move)
     _check_views(obs)
     template = _model_options(obs, model, radial, tangential, prism, scale)
     q_d, q_p, steps = [], [], {}
     for v in obs.views:
-        c = correct_points(v.corners, obs.board, max_iter=correction_max_iter)
+        c = correct_points(v.corners, obs.board, max_iter=correction_max_iter, max_move=correction_max_move)
         q_d.append(v.corners)
         q_p.append(c.q_corrected)
         steps[v.name] = {"success": c.success, "status": c.status, "iterations": c.iterations,
@@ -274,6 +278,10 @@ def mldc(obs: Observations, *, model="polynomial", radial=2, tangential=True, pr
             "warnings": ["mldc follows the paper exactly: eq. 12 has many more exact solutions than the "
                          "board's homographies, so each view keeps its own projective warp and pixels of "
                          "residual distortion remain; use hmldc for accuracy"]}
+    stopped = [n for n, s in steps.items() if s["status"] == "max_move"]
+    if stopped:
+        diag["warnings"].append(f"eq. 12 stopped by its corner-motion rule in {len(stopped)} of {len(steps)} views "
+                                f"({', '.join(stopped)}): their corners were wandering along eq. 12's flat valley")
     return _finish(obs, m, "mldc", options, diag, t0)
 
 
