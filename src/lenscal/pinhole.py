@@ -326,9 +326,10 @@ def refine_pinhole(q_ideal_views, p_board, K0, rvecs0, tvecs0, *, max_iter=50, f
     return PinholeResult(K, poses[:, :3].copy(), poses[:, 3:].copy(), rms), res
 
 
-def calibrate_from_homographies(q_ideal_views, p_board, homographies, image_size):
+def calibrate_from_homographies(q_ideal_views, p_board, homographies, image_size, *, max_iter=50):
     """Zhang's method on ideal pixels, started from known homographies (None: the linear DLT ones of
-    the ideal corners, :func:`fit_homographies_dlt`): closed form, poses, then :func:`refine_pinhole`.
+    the ideal corners, :func:`fit_homographies_dlt`): closed form, poses, then :func:`refine_pinhole`
+    (``max_iter`` LM iterations; 0 = the closed form only, e.g. as the start of a refinement).
     Falls back to :func:`calibrate_pinhole` (OpenCV) if the closed form is degenerate."""
     try:
         if homographies is None:
@@ -339,5 +340,5 @@ def calibrate_from_homographies(q_ideal_views, p_board, homographies, image_size
         return calibrate_pinhole(q_ideal_views, p_board, image_size)
     rv = np.array([p[0] for p in poses])
     tv = np.array([p[1] for p in poses])
-    result, lm = refine_pinhole(q_ideal_views, p_board, K0, rv, tv)
+    result, lm = refine_pinhole(q_ideal_views, p_board, K0, rv, tv, max_iter=max_iter)
     return result
