@@ -185,16 +185,17 @@ def test_jacobian_derivatives_match_finite_differences():
 def test_nmldc_straightness_jacobian_is_exact(monkeypatch, normalise):
     """The LM's Jacobian (line fits eliminated; the observed-image factor differentiated in
     closed form) against central differences of its own residuals."""
-    import lenscal.baselines as B
+    import lenscal.lm as L
     sim = simulate("hard", 0.3, rng=1, n_train=4, n_test=1)
     seen = {}
-    real = B._secant_lm
+    real = L.levenberg_marquardt
 
     def spy(residual, x0, **kw):
-        seen["f"], seen["x"] = residual, np.array(x0, float)
+        if kw.get("secant"):  # the straightness fit (Zhang's LM comes later)
+            seen["f"], seen["x"] = residual, np.array(x0, float)
         return real(residual, x0, **kw)
 
-    monkeypatch.setattr(B, "_secant_lm", spy)
+    monkeypatch.setattr(L, "levenberg_marquardt", spy)  # nmldc imports it at call time
     nmldc(sim.train, normalise=normalise)
     f, x = seen["f"], seen["x"] + np.array([0.01, 0.005, 0.001, -0.001, 3.0, -2.0])
     r, J = f(x, True)
@@ -207,20 +208,3 @@ def test_nmldc_straightness_jacobian_is_exact(monkeypatch, normalise):
         assert np.linalg.norm(fd - J[:, i]) <= 1e-6 * np.linalg.norm(fd)
 
 
-def test_secant_lm_solves_a_large_residual_problem():
-    """The structured-secant LM reaches the minimum of a small nonlinear problem with large
-    residuals (where Gauss-Newton converges slowly), as scipy's least_squares does."""
-    from scipy.optimize import least_squares
-    from lenscal.baselines import _secant_lm
-    t = np.linspace(0, 4, 60)
-    y = 3.0 * np.exp(-0.7 * t) + np.random.default_rng(2).normal(0, 0.5, t.size)
-
-    def res(x, jac):
-        e = np.exp(-x[1] * t)
-        r = x[0] * e - y
-        return (r, np.column_stack([e, -x[0] * t * e])) if jac else r
-
-    out = _secant_lm(res, np.array([1.0, 0.1]), max_iter=100)
-    ref = least_squares(lambda x: res(x, False), [1.0, 0.1], xtol=1e-14, ftol=1e-14, gtol=1e-14)
-    assert out.success and np.allclose(out.x, ref.x, rtol=1e-6)
-    assert out.cost == pytest.approx(ref.cost, rel=1e-10)

@@ -454,3 +454,25 @@ def test_matrix_free_solver_failure_is_reported_as_singular():
     out = levenberg_marquardt(matrix_free(rosenbrock, fail=True), [-1.2, 1.0])
     assert (out.status, out.nit, out.nfev) == (ref.status, ref.nit, ref.nfev) == ("singular", ref.nit, 1)
     np.testing.assert_array_equal(out.x, [-1.2, 1.0])
+
+
+def test_secant_model_solves_a_large_residual_problem():
+    """The structured-secant LM reaches the minimum of a small nonlinear problem with large
+    residuals (where Gauss-Newton converges slowly), as scipy's least_squares does."""
+    from scipy.optimize import least_squares
+    t = np.linspace(0, 4, 60)
+    y = 3.0 * np.exp(-0.7 * t) + np.random.default_rng(2).normal(0, 0.5, t.size)
+
+    def res(x, jac):
+        e = np.exp(-x[1] * t)
+        r = x[0] * e - y
+        return (r, np.column_stack([e, -x[0] * t * e])) if jac else r
+
+    out = levenberg_marquardt(res, np.array([1.0, 0.1]), max_iter=100, secant=True)
+    gn = levenberg_marquardt(res, np.array([1.0, 0.1]), max_iter=100)
+    ref = least_squares(lambda x: res(x, False), [1.0, 0.1], xtol=1e-14, ftol=1e-14, gtol=1e-14)
+    assert out.success and np.allclose(out.x, ref.x, rtol=1e-6)
+    assert out.cost == pytest.approx(ref.cost, rel=1e-10)
+    assert gn.success and np.allclose(gn.x, out.x, rtol=1e-6)
+    with pytest.raises(InputError, match="secant"):
+        levenberg_marquardt(res, np.array([1.0, 0.1]), secant=True, loss="huber")

@@ -373,113 +373,6 @@ def _closed_form_k1_p1(q_views, board, template: PolynomialModel, rounds=3):
     return model
 
 
-def _secant_lm(residual, x0, *, max_iter=200, ftol=1e-12, xtol=1e-12, gtol=1e-10, lambda0=1e-4, rms_tol=0.0):
-    """Levenberg-Marquardt for a small, dense, large-residual least-squares problem
-    ``min 0.5 |r(x)|^2`` with a structured secant model of the Hessian (Dennis, Gay & Welsch 1981,
-    NL2SOL): ``H = J^T J + S``, where ``S`` ~ sum_i r_i d2r_i is updated from consecutive
-    Jacobians (``y# = (J_new - J)^T r_new``, sized by ``min(1, |s.y#| / |s.S.s|)``). Each
-    iteration takes the damped step of whichever model (Gauss-Newton or augmented) predicted the
-    last actual decrease better; damping, acceptance and stopping rules are those of
-    :func:`lenscal.lm.levenberg_marquardt`.
-
-    Why: on a flat valley with noise-level residuals (the plumb-line centre/tangential ambiguity)
-    J^T J misjudges the curvature by tens of percent, so Gauss-Newton crawls (gain ratio ~0.35 for
-    tens of iterations); the augmented model restores fast convergence to the same minimum.
-    ``rms_tol``: also stop (status "ftol") once the RMS residual is below it (noise-free data:
-    nothing left to fit). ``residual(x, jac)`` as for lenscal.lm. Returns a :class:`lenscal.lm.LMResult`.
-    """
-    from .lm import LMResult
-    x = np.array(x0, float)
-    r, J = residual(x, True)
-    if not np.all(np.isfinite(r)):
-        raise EstimationError("nmldc: straightness residuals are not finite at the closed-form start")
-    nfev = 1
-    cost = 0.5 * float(r @ r)
-    A, g = J.T @ J, J.T @ r
-    n = len(x)
-    S = np.zeros((n, n))
-    D = np.maximum(np.diag(A).copy(), 1e-12)
-    lam, nu = lambda0, 2.0
-    use_aug = False
-    status, message, nit = "max_iter", f"stopped after max_iter={max_iter} iterations", 0
-    for nit in range(1, max_iter + 1):
-        gnorm = float(np.max(np.abs(g) / np.sqrt(D)))
-        if gnorm <= gtol * max(1.0, np.sqrt(2 * cost)):
-            status, message, nit = "gtol", "gradient below gtol", nit - 1
-            break
-        if np.sqrt(2 * cost / len(r)) < rms_tol:
-            status, message, nit = "ftol", f"RMS residual below {rms_tol:g}", nit - 1
-            break
-        H = A + S if use_aug else A
-        try:
-            L = np.linalg.cholesky(H + lam * np.diag(D))
-            dx = -np.linalg.solve(L.T, np.linalg.solve(L, g))
-        except np.linalg.LinAlgError:  # the augmented model is not positive definite here
-            H = A
-            try:
-                dx = np.linalg.solve(A + lam * np.diag(D), -g)
-            except np.linalg.LinAlgError:
-                dx = None
-        if dx is None or not np.all(np.isfinite(dx)):
-            lam *= nu
-            nu *= 2
-            if lam > 1e16:
-                status, message = "singular", "normal equations singular even with heavy damping"
-                break
-            continue
-        x_new = x + dx
-        r_new = residual(x_new, False)
-        nfev += 1
-        cost_new = 0.5 * float(r_new @ r_new) if np.all(np.isfinite(r_new)) else np.inf
-        actual = cost - cost_new
-        pred_gn = -float(g @ dx + 0.5 * dx @ A @ dx)
-        pred_aug = -float(g @ dx + 0.5 * dx @ (A + S) @ dx)
-        predicted = pred_aug if H is not A else pred_gn
-        if np.isfinite(cost_new):  # the next step with the model that predicted this one better
-            use_aug = abs(pred_aug - actual) < abs(pred_gn - actual)
-        gain = actual / predicted if predicted > 0 else -1.0
-        if np.isfinite(cost_new) and cost_new < cost and gain > 0:
-            small_step = np.linalg.norm(dx) <= xtol * (np.linalg.norm(x) + xtol)
-            small_decrease = actual <= ftol * cost
-            r2, J2 = residual(x_new, True)
-            nfev += 1
-            g2 = J2.T @ r2
-            ysh = (J2 - J).T @ r2
-            y = g2 - g
-            sSs = float(dx @ S @ dx)
-            if sSs != 0:
-                S = S * min(1.0, abs(float(dx @ ysh)) / abs(sSs))
-            ys = float(y @ dx)
-            if ys > 0:
-                v = ysh - S @ dx
-                S = S + (np.outer(v, y) + np.outer(y, v)) / ys - float(v @ dx) * np.outer(y, y) / ys ** 2
-            x, r, J, cost, g = x_new, r2, J2, cost_new, g2
-            A = J.T @ J
-            D = np.maximum(D, np.diag(A))
-            lam *= max(1 / 30, 1 - (2 * gain - 1) ** 3)
-            nu = 2.0
-            if small_decrease:
-                status, message = "ftol", "relative cost decrease below ftol"
-                break
-            if small_step:
-                status, message = "xtol", "relative step below xtol"
-                break
-        else:
-            lam *= nu
-            nu *= 2
-            if lam > 1e16:
-                gn = float(np.max(np.abs(g) / np.sqrt(D)))
-                if np.linalg.norm(dx) <= xtol * (np.linalg.norm(x) + xtol) or cost == 0 \
-                        or gn <= 1e-6 * max(1.0, np.sqrt(2 * cost)):
-                    status, message = "xtol", "no further decrease possible (at a minimum to machine precision)"
-                else:
-                    status, message = "stalled", "no decrease possible even with heavy damping"
-                break
-    gnorm = float(np.max(np.abs(g) / np.sqrt(D)))
-    return LMResult(x=x, cost=cost, success=status in ("gtol", "ftol", "xtol"), status=status, message=message,
-                    nit=nit, nfev=nfev, residual=r, normal_matrix=A, gradient_norm=gnorm)
-
-
 @_validated
 def nmldc(obs: Observations, *, radial=2, tangential=True, fix_centre=False, scale="auto",
           normalise="observed", loss="linear", f_scale=1.0, max_iter=200) -> Calibration:
@@ -499,9 +392,10 @@ def nmldc(obs: Observations, *, radial=2, tangential=True, fix_centre=False, sca
        total-least-squares lines (every row and column with >= 3 corners, every view), with the
        exact Jacobian of the line fit (the lines are eliminated, variable projection style, as in
        Devernay & Faugeras 2001, "Straight lines have to be straight"). With the default linear
-       loss the LM carries a structured secant model of the Hessian (:func:`_secant_lm`,
-       NL2SOL-style), which the flat centre/tangential valley needs to converge in ~5-20
-       iterations instead of 10-45; robust losses use :func:`lenscal.lm.levenberg_marquardt`.
+       loss the LM carries a structured secant model of the Hessian (``secant=True`` of
+       :func:`lenscal.lm.levenberg_marquardt`, NL2SOL-style), which the flat centre/tangential
+       valley needs to converge in ~5-20 iterations instead of 10-45; robust losses use the
+       plain Gauss-Newton model.
     3. Zhang (:func:`lenscal.pinhole.calibrate_from_homographies`) on the undistorted corners for K; the
        coefficients are then re-expressed on the focal length, as ``hmldc`` does.
 
@@ -660,9 +554,10 @@ def nmldc(obs: Observations, *, radial=2, tangential=True, fix_centre=False, sca
         # the flat centre/tangential valley: a structured secant model of the Hessian instead of
         # Gauss-Newton's crawl, little initial damping (the closed form starts close), and a
         # relative cost decrease of 1e-9 to stop (the centre then sits well under a pixel from
-        # the minimum, whose statistical spread is tens of pixels), or an RMS residual of 1e-12 px
+        # the minimum, whose statistical spread is tens of pixels), or every residual below 1e-12 px
         # (noise-free data: the lines are straight to rounding)
-        res = _secant_lm(residual, theta0[free], max_iter=max_iter, lambda0=1e-6, ftol=1e-9, rms_tol=1e-12)
+        res = levenberg_marquardt(residual, theta0[free], max_iter=max_iter, lambda0=1e-6, ftol=1e-9, atol=1e-12,
+                                  secant=True)
     else:
         res = levenberg_marquardt(residual, theta0[free], loss=loss, f_scale=f_scale, max_iter=max_iter)
     theta = theta0.copy()

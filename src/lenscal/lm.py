@@ -212,9 +212,23 @@ def _check_int(v, name, lo):
         raise InputError(f"`{name}` must be an integer >= {lo}, got {v!r}")
 
 
+def _secant_update(S, s, ysh, y):
+    """NL2SOL's structured secant update of ``S`` (~ sum_i r_i d2r_i) for the step ``s``, with
+    ``ysh = (J_new - J)^T r_new`` and the gradient change ``y``; sized first by
+    ``min(1, |s.ysh| / |s.S.s|)``."""
+    sSs = float(s @ S @ s)
+    if sSs != 0:
+        S = S * min(1.0, abs(float(s @ ysh)) / abs(sSs))
+    ys = float(y @ s)
+    if ys > 0:
+        v = ysh - S @ s
+        S = S + (np.outer(v, y) + np.outer(y, v)) / ys - float(v @ s) * np.outer(y, y) / ys ** 2
+    return S
+
+
 def levenberg_marquardt(residual, x0, *, loss="linear", f_scale=1.0, loss_group=1, max_iter=100,
                         ftol=1e-12, xtol=1e-12, gtol=1e-10, atol=0.0, lambda0=1e-4, linear_solver=None,
-                        callback=None, trace=None, return_normal=True) -> LMResult:
+                        callback=None, trace=None, return_normal=True, secant=False) -> LMResult:
     """Minimise ``0.5 * sum(rho(r(x)^2))`` by Levenberg-Marquardt (see the module docstring).
 
     ``linear_solver(A, b) -> x or None`` replaces :func:`solve_normal` (e.g. a Schur complement).
@@ -225,6 +239,13 @@ def levenberg_marquardt(residual, x0, *, loss="linear", f_scale=1.0, loss_group=
     ``J`` may be matrix-free (see the module docstring): the LM then calls its ``gradient`` and
     ``damped_solve`` instead of forming ``J^T W J``; ``return_normal=False`` skips assembling the
     result's ``normal_matrix`` for it (None), which nothing else needs.
+    ``secant=True`` (linear loss, dense J, small problems) carries a structured secant model ``S``
+    of the Hessian's second-order part, ``H = J^T J + S`` (Dennis, Gay & Welsch 1981, NL2SOL):
+    ``S`` is updated from consecutive Jacobians (``y# = (J_new - J)^T r_new``, sized by
+    ``min(1, |s.y#| / |s.S.s|)``) and each step uses whichever model (Gauss-Newton or augmented)
+    predicted the last actual decrease better. On a flat valley with noise-level residuals J^T J
+    misjudges the curvature by tens of percent and Gauss-Newton crawls (gain ~0.35 for tens of
+    iterations); the augmented model converges in a few.
     """
     if not isinstance(loss, str) or loss not in LOSSES:
         raise InputError(f"unknown loss {loss!r}; expected one of {', '.join(LOSSES)}")
@@ -234,6 +255,8 @@ def levenberg_marquardt(residual, x0, *, loss="linear", f_scale=1.0, loss_group=
         _check_number(v, name, strictly_positive=False)
     _check_int(max_iter, "max_iter", 0)
     _check_int(loss_group, "loss_group", 1)
+    if secant and loss != "linear":
+        raise InputError("`secant` needs the linear loss")
     solve = linear_solver or solve_normal
     try:
         x = np.array(x0, dtype=float)
@@ -250,9 +273,13 @@ def levenberg_marquardt(residual, x0, *, loss="linear", f_scale=1.0, loss_group=
                          f"{np.shape(r)} and {tuple(J.shape)}")
     if len(r) % loss_group:
         raise InputError(f"`loss_group`={loss_group} does not divide the number of residuals {len(r)}")
+    if secant and not isinstance(J, np.ndarray):
+        raise InputError("`secant` needs a dense Jacobian (numpy array)")
     cost, w = _cost_weights(r, loss, f_scale, loss_group)
     A, g, dA = _prepare(J, r, w)
     D = np.maximum(dA, 1e-12)
+    S = np.zeros((len(x), len(x))) if secant else None
+    use_aug = False
     lam = lambda0
     nu = 2.0
     status, message = "max_iter", f"stopped after max_iter={max_iter} iterations"
@@ -265,7 +292,15 @@ def levenberg_marquardt(residual, x0, *, loss="linear", f_scale=1.0, loss_group=
         if gnorm <= gtol * max(1.0, np.sqrt(2 * cost)):
             status, message, nit = "gtol", "gradient below gtol", nit - 1
             break
-        dx = J.damped_solve(lam * D, -g) if A is None else solve(_add_diag(A, lam * D), -g)
+        aug = False
+        if use_aug:  # the augmented model, if positive definite here
+            try:
+                c = scipy.linalg.cho_factor(A + S + np.diag(lam * D), check_finite=False)
+                dx, aug = scipy.linalg.cho_solve(c, -g, check_finite=False), True
+            except (np.linalg.LinAlgError, ValueError):
+                pass
+        if not aug:
+            dx = J.damped_solve(lam * D, -g) if A is None else solve(_add_diag(A, lam * D), -g)
         if dx is None:
             lam *= nu
             nu *= 2
@@ -278,17 +313,26 @@ def levenberg_marquardt(residual, x0, *, loss="linear", f_scale=1.0, loss_group=
         nfev += 1
         cost_new = _cost_weights(r_new, loss, f_scale, loss_group)[0] if np.all(np.isfinite(r_new)) else np.inf
         predicted = 0.5 * float(dx @ (lam * D * dx - g))  # = -(g.dx + 0.5 dx.A.dx) for the damped step
+        if secant:
+            pred_gn = -float(g @ dx + 0.5 * dx @ A @ dx)
+            pred_aug = -float(g @ dx + 0.5 * dx @ (A + S) @ dx)
+            if aug:
+                predicted = pred_aug
+            if np.isfinite(cost_new):  # the next step with the model that predicted this one better
+                use_aug = abs(pred_aug - (cost - cost_new)) < abs(pred_gn - (cost - cost_new))
         gain = (cost - cost_new) / predicted if predicted > 0 else -1.0
         if trace is not None:
             trace.append((nit, cost, cost_new, lam, gain))
         if np.isfinite(cost_new) and cost_new < cost and gain > 0:
             small_step = np.linalg.norm(dx) <= xtol * (np.linalg.norm(x) + xtol)
             small_decrease = (cost - cost_new) <= ftol * cost
-            x, cost_prev = x_new, cost
+            x, cost_prev, J_old, g_old = x_new, cost, J, g
             r, J = residual(x, True)
             nfev += 1
             cost, w = _cost_weights(r, loss, f_scale, loss_group)
             A, g, dA = _prepare(J, r, w)
+            if secant:
+                S = _secant_update(S, dx, (J - J_old).T @ r, g - g_old)
             D = np.maximum(D, dA)
             lam *= max(1 / 30, 1 - (2 * gain - 1) ** 3)
             nu = 2.0
