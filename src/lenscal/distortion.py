@@ -357,9 +357,9 @@ class PolynomialModel(DistortionModel):
         return (tuple(f"k{i + 1}" for i in range(c["radial"]))
                 + (("p1", "p2") if c["tangential"] else ()) + (("s1", "s2") if c["prism"] else ()))
 
-    def delta(self, x, level=2):
-        """``delta(x)`` (N,2), ``d delta/dx`` (N,2,2), basis ``d delta/dcoeffs`` (N,2,P).
-        ``level`` as in :meth:`DistortionModel._g` (Jacobians not asked for are None)."""
+    def _delta_parts(self, x, level):
+        """Component-major pieces of :meth:`delta`: ``(Du, Dv)``, ``(J00, J01, J10, J11)`` (or None,
+        level 0) and the basis ``B`` (2, P, N) (or None below level 2), every array contiguous."""
         c = self.config
         X, Y = x[:, 0], x[:, 1]
         XX, YY, XY = X * X, Y * Y, X * Y
@@ -367,7 +367,7 @@ class PolynomialModel(DistortionModel):
         n = len(x)
         k = self.coeffs
         nr, tang, prism = c["radial"], c["tangential"], c["prism"]
-        B = np.zeros((2, len(k), n)) if level >= 2 else None  # basis, component-major
+        B = np.zeros((2, len(k), n)) if level >= 2 else None
         Du, Dv = np.zeros(n), np.zeros(n)
         R, dR = np.zeros(n), np.zeros(n)  # sum k_i r^2i and its derivative wrt r^2
         rp = np.ones(n)  # r^2(i-1)
@@ -393,10 +393,8 @@ class PolynomialModel(DistortionModel):
             Dv += s2 * r2
             if level >= 2:
                 B[0, -2], B[1, -1] = r2, r2
-        D = np.column_stack([Du, Dv])
         if level < 1:
-            return D, None, None
-        J = np.zeros((n, 2, 2))
+            return (Du, Dv), None, None
         dR2 = 2 * dR
         J00 = R + XX * dR2
         J01 = XY * dR2
@@ -413,8 +411,48 @@ class PolynomialModel(DistortionModel):
             J01 += 2 * s1 * Y
             J10 += 2 * s2 * X
             J11 += 2 * s2 * Y
-        J[:, 0, 0], J[:, 0, 1], J[:, 1, 0], J[:, 1, 1] = J00, J01, J10, J11
+        return (Du, Dv), (J00, J01, J10, J11), B
+
+    def delta(self, x, level=2):
+        """``delta(x)`` (N,2), ``d delta/dx`` (N,2,2), basis ``d delta/dcoeffs`` (N,2,P).
+        ``level`` as in :meth:`DistortionModel._g` (Jacobians not asked for are None)."""
+        (Du, Dv), Jc, B = self._delta_parts(x, level)
+        D = np.column_stack([Du, Dv])
+        if Jc is None:
+            return D, None, None
+        J = np.empty((len(x), 2, 2))
+        J[:, 0, 0], J[:, 0, 1], J[:, 1, 0], J[:, 1, 1] = Jc
         return D, J, (np.ascontiguousarray(B.transpose(2, 0, 1)) if level >= 2 else None)
+
+    def forward(self, q, jacobians=False):
+        """As :meth:`DistortionModel.forward`, assembled from the components directly:
+        ``out = q - S delta``, ``d out/dq = S (I - d delta/dx) / S``, ``d out/dcoeffs = -S B``,
+        ``d out/dc = S (d delta/dx) / S``."""
+        q = check_points(q)
+        S = self.scale
+        (Du, Dv), Jc, B = self._delta_parts((q - self.centre) / S, 2 if jacobians else 0)
+        out = np.column_stack([q[:, 0] - S[0] * Du, q[:, 1] - S[1] * Dv])
+        if not jacobians:
+            return out
+        J00, J01, J10, J11 = Jc
+        n, P = len(q), B.shape[1]
+        rho = S[0] / S[1]
+        dt = np.empty((2, P + 2, n))  # component-major, transposed once at the end
+        dt[0, :P] = B[0] * -S[0]
+        dt[1, :P] = B[1] * -S[1]
+        dt[0, P], dt[0, P + 1], dt[1, P], dt[1, P + 1] = J00, J01 * rho, J10 / rho, J11
+        d_dtheta = dt.transpose(2, 0, 1).copy()
+        d_dq = np.empty((n, 2, 2))
+        d_dq[:, 0, 0], d_dq[:, 0, 1], d_dq[:, 1, 0], d_dq[:, 1, 1] = 1 - J00, -J01 * rho, -J10 / rho, 1 - J11
+        return out, d_dq, d_dtheta
+
+    def _forward_dq(self, q):
+        S = self.scale
+        (Du, Dv), (J00, J01, J10, J11), _ = self._delta_parts((q - self.centre) / S, 1)
+        rho = S[0] / S[1]
+        d_dq = np.empty((len(q), 2, 2))
+        d_dq[:, 0, 0], d_dq[:, 0, 1], d_dq[:, 1, 0], d_dq[:, 1, 1] = 1 - J00, -J01 * rho, -J10 / rho, 1 - J11
+        return np.column_stack([q[:, 0] - S[0] * Du, q[:, 1] - S[1] * Dv]), d_dq
 
     def rescaled(self, new_scale: float) -> "PolynomialModel":
         """The same pixel map with coefficients expressed on another (isotropic) normalisation scale.
