@@ -320,7 +320,7 @@ class _ReducedNormal:
 
 def fit_homography_constrained(q_views, p_board, model: DistortionModel, H0, *, fix_centre=False,
                                image_size=None, centre_prior=None, loss="linear", f_scale=1.0,
-                               max_iter=100, gtol=1e-10, ftol=1e-12, xtol=1e-10,
+                               max_iter=100, gtol=1e-10, ftol=1e-8, xtol=1e-10,
                                inner_iter=20, exact=False) -> JointFit:
     """Joint ML fit of the distortion (+ centre) and per-view homographies.
 
@@ -345,6 +345,9 @@ def fit_homography_constrained(q_views, p_board, model: DistortionModel, H0, *, 
     ``centre_prior = (c0, w)`` adds the residuals ``w * (centre - c0)`` (px): a Gaussian prior on
     the centre with ``w = sigma_noise / sigma_centre`` (MAP estimate; vanishes as noise -> 0).
     With ``image_size`` the centre is also kept inside the image by :func:`centre_barrier`.
+    ``ftol`` 1e-8: a relative cost change that is a chi^2 change of ~3e-4 on 15 x 1120 corners
+    (as in :func:`lenscal.refine.refine_full`; 1e-12 took 24 instead of 14 LM iterations over
+    both stages on 15 simulated data sets for the same field errors to 3 digits).
     """
     V = len(q_views)
     if len(H0) != V:
