@@ -104,8 +104,8 @@ def main(argv=None) -> int:
             print(f"| {level} | {sigma:g} | " + " | ".join(cells) + f" | {tw:.2f} / {tc:.2f} |")
     total_cpu = sum(FIG5_TRIALS_PER_LEVEL * sum(v) / len(v) for v in per_level.values())
     wall = total_cpu / max(1, args.workers)
-    print(f"\nWorst evaluation CPU per method: " + ", ".join(f"{n} {v:.3f} s" for n, v in worst_eval.items()))
-    print(f"Mean CPU per trial: " + ", ".join(f"{lv} {sum(v) / len(v):.2f} s" for lv, v in per_level.items()))
+    print("\nWorst evaluation CPU per method: " + ", ".join(f"{n} {v:.3f} s" for n, v in worst_eval.items()))
+    print("Mean CPU per trial: " + ", ".join(f"{lv} {sum(v) / len(v):.2f} s" for lv, v in per_level.items()))
     print(f"Extrapolated full Fig. 5 sweep (550 trials x {len(names)} methods): {total_cpu / 60:.1f} CPU-min, "
           f"~{wall / 60:.1f} min wall on {args.workers} workers (target <= 15 min)")
     return 0

@@ -1,7 +1,6 @@
 """CLI command ``lenscal evaluate``: metrics of a model on observations, or train/test splits."""
 from __future__ import annotations
 
-import json
 import sys
 
 from ._io import dumps, write_atomic

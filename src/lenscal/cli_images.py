@@ -10,7 +10,6 @@ import warnings
 from pathlib import Path
 
 import cv2
-import numpy as np
 
 from ._io import write_atomic
 from .errors import EstimationError, InputError, LenscalError

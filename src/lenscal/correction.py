@@ -819,8 +819,6 @@ def correction_problem(q_distorted, board: Board, *, parametrisation="offsets",
     cu_m, cv_m = cu[ml], cv[ml]
     xq = xpos[quads]  # (Q, 4)
     xq_safe = np.where(xq >= 0, xq, 0)
-    xd = xpos[mp]
-    xd_safe = np.where(xd >= 0, xd, 0)
     # is the common line the row line (row quadruple) of the corner: for x-mode derivatives
     ones = np.ones(Md)
 

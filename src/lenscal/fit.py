@@ -19,7 +19,7 @@ import numpy as np
 from .distortion import DistortionModel, PolynomialModel, inv2x2, matmul2
 from .errors import EstimationError, InputError
 from .lm import LMResult, levenberg_marquardt
-from .pinhole import apply_homography, fit_homography
+from .pinhole import apply_homography
 
 __all__ = ["fit_closed_form", "fit_pairs", "fit_homography_constrained", "JointFit", "centre_barrier",
            "theta_uncertainty"]

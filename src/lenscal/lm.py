@@ -326,7 +326,7 @@ def levenberg_marquardt(residual, x0, *, loss="linear", f_scale=1.0, loss_group=
         if np.isfinite(cost_new) and cost_new < cost and gain > 0:
             small_step = np.linalg.norm(dx) <= xtol * (np.linalg.norm(x) + xtol)
             small_decrease = (cost - cost_new) <= ftol * cost
-            x, cost_prev, J_old, g_old = x_new, cost, J, g
+            x, J_old, g_old = x_new, J, g
             r, J = residual(x, True)
             nfev += 1
             cost, w = _cost_weights(r, loss, f_scale, loss_group)

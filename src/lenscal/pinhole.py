@@ -12,7 +12,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from .errors import EstimationError, InputError
+from .errors import EstimationError
 
 __all__ = ["project", "project_jacobians", "project_views", "rodrigues", "calibrate_pinhole", "PinholeResult", "solve_pnp",
            "homography_from_pose", "fit_homography", "apply_homography", "zhang_closed_form",
