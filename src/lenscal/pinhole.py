@@ -340,5 +340,11 @@ def calibrate_from_homographies(q_ideal_views, p_board, homographies, image_size
         return calibrate_pinhole(q_ideal_views, p_board, image_size)
     rv = np.array([p[0] for p in poses])
     tv = np.array([p[1] for p in poses])
+    if max_iter == 0:  # the closed form only: its RMS on the ideal corners, no LM set-up
+        d2 = [np.sum((project(p_board, K0, rv[j], tv[j]) - np.asarray(q, float)) ** 2, 1)
+              for j, q in enumerate(q_ideal_views)]
+        d2 = np.concatenate(d2)
+        rms = float(np.sqrt(np.mean(d2[np.isfinite(d2)]))) if np.isfinite(d2).any() else float("nan")
+        return PinholeResult(K0, rv, tv, rms)
     result, lm = refine_pinhole(q_ideal_views, p_board, K0, rv, tv, max_iter=max_iter)
     return result
