@@ -338,12 +338,35 @@ def _opencv_calib(sim):
     return fccm(sim.train)
 
 
+def _per_view_refine(model, q_obs, p3, K, rvec, tvec, max_iter=50):
+    """Reference for the vectorised pose LM: one view's pose minimising
+    sum |D(K [R|t] p) - q_obs|^2 by lenscal.lm, projections by cv2.projectPoints."""
+    from lenscal.lm import levenberg_marquardt
+    from lenscal.pinhole import project_jacobians
+    q_obs = np.asarray(q_obs, float)
+    state = {"q0": q_obs.copy()}
+    n = len(q_obs)
+
+    def residual(x, jac):
+        qi, dqi, _ = project_jacobians(p3, K, x[:3], x[3:])
+        if not jac:
+            r = (model.distort(qi, q0=state["q0"]) - q_obs).ravel()
+            return r if np.all(np.isfinite(r)) else np.full(2 * n, np.inf)
+        qd, Dq, _ = model.distort(qi, jacobians=True, q0=state["q0"])
+        state["q0"] = qd
+        return (qd - q_obs).ravel(), np.einsum("nij,njk->nik", Dq, dqi).reshape(2 * n, 6)
+
+    res = levenberg_marquardt(residual, np.concatenate([np.ravel(rvec), np.ravel(tvec)]), max_iter=max_iter,
+                              ftol=1e-15, xtol=1e-15, gtol=1e-12)
+    return res.x[:3].copy(), res.x[3:].copy(), bool(res.success)
+
+
 @pytest.mark.parametrize("kind", ["polynomial", "opencv"])
 def test_vectorised_poses_match_per_view_solvers(sim_soft_noisy, kind):
     """The poses of all views at once (one LM with 6x6 blocks) are those of the per-view solvers:
     PnP = lenscal.pinhole.solve_pnp (OpenCV's LM), refined = the per-view lenscal.lm refinement;
     with some corners missing (NaN) too."""
-    from lenscal.evaluate import _refine_pose, _view_geometry
+    from lenscal.evaluate import _view_geometry
     from lenscal.pinhole import solve_pnp
     cal = perfect(sim_soft_noisy) if kind == "polynomial" else _opencv_calib(sim_soft_noisy)
     corners = [v.corners.copy() for v in sim_soft_noisy.train.views]
@@ -360,7 +383,7 @@ def test_vectorised_poses_match_per_view_solvers(sim_soft_noisy, kind):
         ok = g["ok"]
         cost = [np.sum((project(p3, cal.K, *pose) - qi)[ok] ** 2) for pose in (g["pnp"], (rv, tv))]
         assert cost[0] <= cost[1] * (1 + 1e-12)
-        r2, t2, s2 = _refine_pose(cal.distortion, v.corners[ok], p3[ok], cal.K, rv, tv)
+        r2, t2, s2 = _per_view_refine(cal.distortion, v.corners[ok], p3[ok], cal.K, rv, tv)
         assert g["refine_success"] and s2
         assert np.allclose(g["refined"][0], r2, atol=1e-8) and np.allclose(g["refined"][1], t2, atol=1e-6)
         # the stored re-projections are D(K [R|t] p) at the refined pose
@@ -371,14 +394,15 @@ def test_vectorised_poses_match_per_view_solvers(sim_soft_noisy, kind):
 def test_pose_problem_gradient_is_exact(sim_soft_noisy):
     """Analytic normal equations of the vectorised pose LM against central differences of its cost
     along the local increment (rotation applied in the camera frame)."""
-    from lenscal.evaluate import _PoseProblem, _rotations
+    from lenscal.evaluate import _PoseProblem
+    from lenscal.pinhole import rodrigues
     cal = perfect(sim_soft_noisy)
     obs = sim_soft_noisy.train
     p3 = obs.board.object_points()
     q = np.stack([v.corners for v in obs.views])[:2]
     prob = _PoseProblem(cal.distortion, cal.K, p3, q, np.all(np.isfinite(q), 2))
     poses = [t for t in sim_soft_noisy.views if t["split"] == "train"][:2]
-    R = _rotations([p["rvec"] for p in poses])
+    R = rodrigues([p["rvec"] for p in poses])[0]
     t = np.array([p["tvec"] for p in poses], float) + [[1.0, -0.5, 2.0], [0.3, 0.2, -1.0]]
     views = np.arange(2)
     cost, A, g, *_ = prob.evaluate(views, R, t, None)
@@ -388,7 +412,7 @@ def test_pose_problem_gradient_is_exact(sim_soft_noisy):
         for sgn in (1, -1):
             dx = np.zeros((2, 6))
             dx[:, i] = sgn * h
-            dR = _rotations(dx[:, :3])
+            dR = rodrigues(dx[:, :3])[0]
             c.append(prob.evaluate(views, dR @ R, (dR @ t[:, :, None])[:, :, 0] + dx[:, 3:], None)[0])
         fd = (c[0] - c[1]) / (2 * h)
         assert np.allclose(fd, g[:, i], rtol=1e-5, atol=1e-6)

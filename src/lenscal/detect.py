@@ -1194,22 +1194,24 @@ def _checker_sign(G, gs):
 
 
 # ====================================================================================== OpenCV
-def _opencv_sb(u8, cols, rows):
+def _opencv_find(finder, u8, cols, rows, flags):
+    """OpenCV's ``finder`` (findChessboardCorners[SB]): the full grid as float32 (N, 1, 2), else None."""
     try:
-        ok, c = cv2.findChessboardCornersSB(u8, (cols, rows), flags=_SB_FLAGS)
+        ok, c = finder(u8, (cols, rows), flags=flags)
     except cv2.error:
         return None
-    if not ok or c is None or len(c) != rows * cols:
-        return None
-    return c.reshape(rows, cols, 2).astype(np.float64)
+    return c if ok and c is not None and len(c) == rows * cols else None
+
+
+def _opencv_sb(u8, cols, rows):
+    c = _opencv_find(cv2.findChessboardCornersSB, u8, cols, rows, _SB_FLAGS)
+    return None if c is None else c.reshape(rows, cols, 2).astype(np.float64)
 
 
 def _opencv_classic(u8, cols, rows):
-    try:
-        ok, c = cv2.findChessboardCorners(u8, (cols, rows), flags=_CLASSIC_FLAGS)
-    except cv2.error:
-        return None
-    if not ok or c is None or len(c) != rows * cols:
+    """The classic detector, then cornerSubPix with a window of 0.4 of the smallest square."""
+    c = _opencv_find(cv2.findChessboardCorners, u8, cols, rows, _CLASSIC_FLAGS)
+    if c is None:
         return None
     G = c.reshape(rows, cols, 2).astype(np.float64)
     d = np.concatenate([np.hypot(*np.diff(G, axis=0).reshape(-1, 2).T), np.hypot(*np.diff(G, axis=1).reshape(-1, 2).T)])

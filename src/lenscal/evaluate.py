@@ -34,7 +34,7 @@ from .calibration import Calibration, _jsonable
 from .distortion import DistortionModel, PolynomialModel, model_from_dict
 from .errors import EstimationError, InputError
 from .observations import Observations
-from .pinhole import apply_homography, fit_homography, project, solve_pnp
+from .pinhole import apply_homography, fit_homography, project, project_views, rodrigues, solve_pnp
 
 __all__ = ["image_grid", "field_error", "field_errors", "training_region", "test_error", "nce",
            "straightness_error", "cross_ratio_error", "parameter_errors", "evaluate", "split_views",
@@ -276,65 +276,6 @@ def _check_truth(t, obs, name="obs", need_poses=True):
 
 
 # --------------------------------------------------------------------------- poses
-def _project_with_jacobian(p3, K, rvec, tvec):
-    import cv2
-    q, J = cv2.projectPoints(np.asarray(p3, float).reshape(-1, 1, 3), np.asarray(rvec, float).reshape(3, 1),
-                             np.asarray(tvec, float).reshape(3, 1), np.asarray(K, float), None)
-    n = len(p3)
-    return q.reshape(n, 2), J.reshape(n, 2, -1)[:, :, :6]
-
-
-def _refine_pose(model, q_obs, p3, K, rvec, tvec, max_iter=50):
-    """Pose minimising the distorted reprojection error sum |D(K [R|t] p) - q_obs|^2 (lenscal.lm)."""
-    from .lm import levenberg_marquardt
-    q_obs = np.asarray(q_obs, float)
-    state = {"q0": q_obs.copy()}
-    n = len(q_obs)
-
-    def residual(x, jac):
-        qi, dqi = _project_with_jacobian(p3, K, x[:3], x[3:])
-        if not jac:
-            qd = model.distort(qi, q0=state["q0"]) if model.closed_form == "undistort" else model.distort(qi)
-            r = (qd - q_obs).ravel()
-            return r if np.all(np.isfinite(r)) else np.full(2 * n, np.inf)
-        if model.closed_form == "undistort":
-            qd, Dq, _ = model.distort(qi, jacobians=True, q0=state["q0"])
-        else:
-            qd, Dq, _ = model.distort(qi, jacobians=True)
-        if not np.all(np.isfinite(qd)):
-            raise EstimationError("the distortion model cannot be inverted at some re-projected corners")
-        state["q0"] = qd
-        return (qd - q_obs).ravel(), np.einsum("nij,njk->nik", Dq, dqi).reshape(2 * n, 6)
-
-    x0 = np.concatenate([np.ravel(rvec), np.ravel(tvec)])
-    try:
-        res = levenberg_marquardt(residual, x0, max_iter=max_iter, ftol=1e-15, xtol=1e-15, gtol=1e-12)
-    except (InputError, EstimationError):
-        return np.ravel(rvec), np.ravel(tvec), False
-    return res.x[:3].copy(), res.x[3:].copy(), bool(res.success)
-
-
-def _rotations(rvecs):
-    """Rotation matrices (V, 3, 3) of rotation vectors (V, 3) (Rodrigues, vectorised)."""
-    w = np.asarray(rvecs, float).reshape(-1, 3)
-    th = np.sqrt(np.sum(w * w, 1))
-    small = th < 1e-12
-    ths = np.where(small, 1.0, th)
-    k = w / ths[:, None]
-    s, c = np.sin(th), np.cos(th)
-    Kx = np.zeros((len(w), 3, 3))
-    Kx[:, 0, 1], Kx[:, 0, 2], Kx[:, 1, 2] = -k[:, 2], k[:, 1], -k[:, 0]
-    Kx[:, 1, 0], Kx[:, 2, 0], Kx[:, 2, 1] = k[:, 2], -k[:, 1], k[:, 0]
-    R = np.eye(3)[None] + s[:, None, None] * Kx + (1 - c)[:, None, None] * (Kx @ Kx)
-    if small.any():  # first order: I + [w]x
-        W = np.zeros((int(small.sum()), 3, 3))
-        ws = w[small]
-        W[:, 0, 1], W[:, 0, 2], W[:, 1, 2] = -ws[:, 2], ws[:, 1], -ws[:, 0]
-        W[:, 1, 0], W[:, 2, 0], W[:, 2, 1] = ws[:, 2], -ws[:, 1], ws[:, 0]
-        R[small] = np.eye(3)[None] + W
-    return R
-
-
 def _rvecs(R):
     """Rotation vectors (V, 3) of rotation matrices (V, 3, 3) (cv2.Rodrigues per view)."""
     import cv2
@@ -512,7 +453,7 @@ def _refine_poses(model, K, p3, q_obs, mask, rvecs, tvecs, *, max_iter=50, ftol=
     the start) and the re-projections ``q`` (V, N, 2) at the final poses (NaN off-mask)."""
     prob = _PoseProblem(model, K, p3, q_obs, mask)
     V = len(rvecs)
-    R = _rotations(rvecs)
+    R = rodrigues(rvecs)[0]
     t = np.array(tvecs, float).reshape(V, 3)
     allv = np.arange(V)
     start = q_obs if prob.iterative else None
@@ -546,7 +487,7 @@ def _refine_poses(model, K, p3, q_obs, mask, rvecs, tvecs, *, max_iter=50, ftol=
             idx, dx, predicted = idx[~flat], dx[~flat], predicted[~flat]
             if not idx.size:
                 break
-        dR = _rotations(dx[:, :3])  # the increment acts in the camera frame: pc' = dR pc + dt
+        dR = rodrigues(dx[:, :3])[0]  # the increment acts in the camera frame: pc' = dR pc + dt
         Rn = np.matmul(dR, R[idx])
         tn = np.matmul(dR, t[idx][:, :, None])[:, :, 0] + dx[:, 3:]
         cn, An, gn_, qn, fn, fjn = prob.evaluate(idx, Rn, tn, q[idx] if prob.iterative else None,
@@ -583,15 +524,6 @@ def _refine_poses(model, K, p3, q_obs, mask, rvecs, tvecs, *, max_iter=50, ftol=
     return _rvecs(R), t, success, failed, q
 
 
-def _project_views(p3, K, rvecs, tvecs):
-    """Ideal pixels (V, N, 2) of the board points ``p3`` (N, 3) in every view's pose (vectorised
-    :func:`lenscal.pinhole.project`)."""
-    R = _rotations(rvecs)
-    pc = np.matmul(np.asarray(p3, float)[None], np.swapaxes(R, 1, 2)) + np.asarray(tvecs, float).reshape(-1, 1, 3)
-    K = np.asarray(K, float)
-    return (pc[..., :2] / pc[..., 2:3]) @ K[:2, :2].T + K[:2, 2]
-
-
 def _view_geometry(calib, obs, *, refine=True):
     """Per view: observed corners, ideal (undistorted) corners, the PnP pose on the ideal corners
     and (``refine``) the pose refined on the distorted reprojection error.
@@ -601,7 +533,7 @@ def _view_geometry(calib, obs, *, refine=True):
     the vectorised :func:`_refine_poses`; a view where IPPE fails goes through ``solve_pnp``
     itself); the refinement on the distorted error by :func:`_refine_poses` too (a view whose
     distortion cannot be solved at the re-projections of its PnP pose keeps that pose, unrefined,
-    with ``refine_success`` False, as the per-view LM :func:`_refine_pose` does). Share the result
+    with ``refine_success`` False, as a per-view LM would). Share the result
     between metrics (their ``_geometry=``).
     """
     import cv2
@@ -688,8 +620,10 @@ def test_error(calib: Calibration, obs: Observations, *, refine_pose=True, _geom
                         for g, u in zip(geo, use)])
         need = ~np.all(np.isfinite(qrs), 2)
         if need.any():
-            qi = _project_views(p3, K, [p[0] for p in poses], [p[1] for p in poses])
-            qrs[need] = calib.distort(qi[need])
+            V, N = len(poses), len(p3)
+            qi = project_views(np.tile(p3, (V, 1)), np.arange(V + 1) * N, np.asarray(K, float),
+                               np.array([p[0] for p in poses]), np.array([p[1] for p in poses]), jacobian=False)[0]
+            qrs[need] = calib.distort(qi.reshape(V, N, 2)[need])
     for g, qr, (rv, tv) in zip(geo, qrs, poses if geo else []):
         valid = np.all(np.isfinite(g["q"]), 1)
         ok = valid & np.all(np.isfinite(qr), 1) & g["ok"]

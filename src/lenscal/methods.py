@@ -90,19 +90,7 @@ def _finish(obs, model, method, options, diagnostics, t0, *, homographies=None, 
         rf = refine_full(q_views, p3, model, K, rvecs, tvecs, image_size=obs.image_size, loss=loss, f_scale=f_scale,
                          fix_centre=fix_centre, centre_prior=centre_prior, centre_sigma=centre_sigma)
         model, K, rvecs, tvecs = rf.model, rf.K, rf.rvecs, rf.tvecs
-        diagnostics["refine"] = rf.diagnostics
-        warning = None if fix_centre else centre_border_warning(model.centre, obs.image_size)
-        if warning:
-            diagnostics.setdefault("warnings", []).append(warning)
-        fit = diagnostics.get("distortion_fit")
-        if isinstance(fit, dict) and fit.get("stage") == "refine":  # the distortion was fitted here
-            fit.update({k: rf.diagnostics[k] for k in ("success", "status", "message", "iterations", "cost",
-                                                        "rms_px")},
-                       view_rms_px=dict(zip(obs.names, rf.diagnostics["view_rms_px"])),
-                       noise_estimate_px=rf.diagnostics["noise_px"])
-            if not rf.diagnostics["success"]:
-                diagnostics.setdefault("warnings", []).append(
-                    f"distortion fit did not converge: {rf.diagnostics['message']}")
+        _record_refinement(diagnostics, rf, obs, fix_centre)
     if isinstance(model, PolynomialModel) and model.scale[0] == model.scale[1]:
         old = model
         model = model.rescaled(float(np.sqrt(K[0, 0] * K[1, 1])))  # coefficients on the focal length
@@ -110,13 +98,29 @@ def _finish(obs, model, method, options, diagnostics, t0, *, homographies=None, 
                   diagnostics.get("refine", {}).get("uncertainty")):
             if u is not None:
                 _rescale_uncertainty(u, old, model)
-    fit = diagnostics.get("distortion_fit")
-    if isinstance(fit, dict) and fit.get("stage") == "refine" and "uncertainty" in diagnostics.get("refine", {}):
-        fit["uncertainty"] = _marginal(diagnostics["refine"]["uncertainty"], model.theta_names)
     poses = {v.name: {"rvec": rvecs[j].tolist(), "tvec": tvecs[j].tolist()} for j, v in enumerate(obs.views)}
     diagnostics["seconds"] = time.perf_counter() - t0
     return Calibration(distortion=model, image_size=obs.image_size, camera_matrix=K, board=obs.board,
                        method=method, options=options, diagnostics=diagnostics, poses=poses)
+
+
+def _record_refinement(diagnostics, rf, obs, fix_centre):
+    """Store the full refinement's diagnostics; when the distortion was fitted there (hmldc's
+    default path, ``distortion_fit["stage"] == "refine"``) also as ``distortion_fit``, with the
+    distortion's marginal uncertainty; warnings for a centre held at the border or no convergence."""
+    d = rf.diagnostics
+    diagnostics["refine"] = d
+    warnings = [] if fix_centre else [centre_border_warning(rf.model.centre, obs.image_size)]
+    fit = diagnostics.get("distortion_fit")
+    if isinstance(fit, dict) and fit.get("stage") == "refine":
+        fit.update({k: d[k] for k in ("success", "status", "message", "iterations", "cost", "rms_px")},
+                   view_rms_px=dict(zip(obs.names, d["view_rms_px"])), noise_estimate_px=d["noise_px"],
+                   uncertainty=_marginal(d["uncertainty"], rf.model.theta_names))
+        if not d["success"]:
+            warnings.append(f"distortion fit did not converge: {d['message']}")
+    diagnostics.setdefault("warnings", []).extend(w for w in warnings if w)
+    if not diagnostics["warnings"]:
+        del diagnostics["warnings"]
 
 
 def centre_border_warning(centre, image_size, margin=1.0):

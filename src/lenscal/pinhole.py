@@ -45,7 +45,7 @@ def rodrigues(rvecs, jacobian=False):
     """Rotation matrices (V, 3, 3) of Rodrigues vectors ``rvecs`` (V, 3) (OpenCV's convention),
     and with ``jacobian`` their derivatives ``dR[v, i] = dR/d rvec_i`` (V, 3, 3, 3), by
     Gallego & Yezzi's formula ``dR/dv_i = (v_i [v]x + [v x (I - R) e_i]x) R / |v|^2``
-    (``[e_i]x`` at |v| -> 0)."""
+    (first order, ``I + [v]x`` and ``[e_i]x``, below |v| = 1e-12)."""
     v = np.asarray(rvecs, float).reshape(-1, 3)
     th = np.linalg.norm(v, axis=1)
     small = th < 1e-12
@@ -54,6 +54,8 @@ def rodrigues(rvecs, jacobian=False):
     Kx = _skew(k)
     s, c = np.sin(th)[:, None, None], np.cos(th)[:, None, None]
     R = np.eye(3) + s * Kx + (1 - c) * (Kx @ Kx)
+    if small.any():  # first order below the switch: I + [v]x
+        R[small] = np.eye(3) + _skew(v[small])
     if not jacobian:
         return R, None
     I = np.eye(3)
