@@ -1083,11 +1083,15 @@ def _fit_window(pos, refiner, rows, cols, rounds=12, x_thr=0.35, quick=None):
         if m.any():
             X[m] = _xness(refiner, pos, mask=m)[m]
 
-    for _ in range(rounds):
+    def window():  # placed nodes, X-test mask and the best rows x cols window (None: too few)
         placed = np.isfinite(pos[..., 0])
         Xm = np.nan_to_num(X) > x_thr
         win = _best_window(Xm, placed, rows, cols)
-        if win is None or win[6] < 0.5 * n:
+        return placed, Xm, (None if win is None or win[6] < 0.5 * n else win)
+
+    for _ in range(rounds):
+        placed, Xm, win = window()
+        if win is None:
             return None, None
         _, r0, c0, h, w, tr, nx = win
         inwin = np.zeros(placed.shape, bool)
@@ -1130,10 +1134,8 @@ def _fit_window(pos, refiner, rows, cols, rounds=12, x_thr=0.35, quick=None):
         if quick is not None and 2 * int(ok.sum()) < int(new.sum()):
             quick["stopped"] = True
             break
-    placed = np.isfinite(pos[..., 0])
-    Xm = np.nan_to_num(X) > x_thr
-    win = _best_window(Xm, placed, rows, cols)
-    if win is None or win[6] < 0.5 * n:
+    placed, Xm, win = window()
+    if win is None:
         return None, None
     _, r0, c0, h, w, tr, nx = win
     # the chessboard must end at the window: a line of X nodes just outside it means the board
