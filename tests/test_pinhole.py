@@ -67,3 +67,55 @@ def test_project_views_jacobian_by_finite_differences(views):
         Km[r, c] -= h
         fd = (project_views(p3, starts, Kp, rv, tv, False)[0] - project_views(p3, starts, Km, rv, tv, False)[0]) / (2 * h)
         np.testing.assert_allclose(dK[:, :, i], fd, rtol=1e-6, atol=1e-6)
+
+
+def test_rotation_left_jacobian(views):
+    """d(R p)/d rvec = -[R p]x J_l: against the Rodrigues derivative, including the small-angle
+    series (|v| < 1e-3) and a half turn."""
+    from lenscal.pinhole import _skew, rotation_left_jacobian
+    _, _, _, rv, _ = views
+    rv = np.vstack([rv, [[2e-4, -1e-4, 3e-4]], [[0.9e-3, 0, 0]], [[1.1e-3, 0, 0]]])
+    R, dR = rodrigues(rv, jacobian=True)
+    Jl = rotation_left_jacobian(rv)
+    p = np.array([0.3, -1.2, 0.7])
+    for j in range(len(rv)):
+        D = np.stack([dR[j, i] @ p for i in range(3)], axis=1)  # column i: dR/dv_i p
+        np.testing.assert_allclose(-_skew(R[j] @ p) @ Jl[j], D, atol=1e-12)
+
+
+def _dlt_reference(p, q, ok):
+    """Normalised DLT of one view by the SVD of its 2N x 9 design matrix over the observed
+    corners ``ok``; the board is normalised over all its points (one template for every view)."""
+    def norm(x):
+        m = x.mean(0)
+        s = np.sqrt(2) / np.sqrt(np.mean(np.sum((x - m) ** 2, 1)))
+        return np.array([[s, 0, -s * m[0]], [0, s, -s * m[1]], [0, 0, 1]])
+    Tp, Tq = norm(p), norm(q[ok])
+    p, q = p[ok], q[ok]
+    a = p @ Tp[:2, :2].T + Tp[:2, 2]
+    b = q @ Tq[:2, :2].T + Tq[:2, 2]
+    rows = []
+    for (x, y), (u, v) in zip(a, b):
+        rows.append([x, y, 1, 0, 0, 0, -u * x, -u * y, -u])
+        rows.append([0, 0, 0, x, y, 1, -v * x, -v * y, -v])
+    H = np.linalg.svd(np.array(rows))[2][-1].reshape(3, 3)
+    H = np.linalg.inv(Tq) @ H @ Tp
+    return H / H[2, 2]
+
+
+def test_batched_dlt_matches_a_per_view_reference():
+    from lenscal.pinhole import fit_homographies_dlt
+    rng = np.random.default_rng(5)
+    p = np.array([[c * 7.5, r * 7.5] for r in range(6) for c in range(8)])
+    q = []
+    for _ in range(4):
+        H = np.eye(3) + rng.normal(scale=[[0.1, 0.1, 5], [0.1, 0.1, 5], [1e-4, 1e-4, 0]])
+        H[:2, :2] *= 9.0
+        w = np.column_stack([p, np.ones(len(p))]) @ H.T
+        q.append(w[:, :2] / w[:, 2:] + rng.normal(scale=0.3, size=(len(p), 2)) + [300, 200])
+    q = np.stack(q)
+    q[1, :10] = np.nan  # missing corners weigh nothing
+    Hs = fit_homographies_dlt(p, q)
+    for j in range(len(q)):
+        ok = np.isfinite(q[j, :, 0])
+        np.testing.assert_allclose(Hs[j], _dlt_reference(p, q[j], ok), rtol=1e-9, atol=1e-9)

@@ -360,58 +360,75 @@ class PolynomialModel(DistortionModel):
     def _delta_parts(self, x, level):
         """Component-major pieces of :meth:`delta`: ``(Du, Dv)``, ``(J00, J01, J10, J11)`` (or None,
         level 0) and the basis ``B`` (2, P, N) (or None below level 2), every array contiguous."""
+        return self._delta_xy(x[:, 0], x[:, 1], level)
+
+    def _delta_xy(self, X, Y, level, values=True):
+        """:meth:`_delta_parts` of normalised coordinates given as two arrays ``X``, ``Y`` of any
+        (equal) shape ``s``: the pieces have shape ``s``, the basis (2, P) + ``s``.
+        ``values=False`` skips ``(Du, Dv)`` (returned as None; for Jacobian-only calls).
+        Radial sums by Horner's rule: ``R = sum k_i r^2i``, ``dR = dR/d(r^2)``."""
         c = self.config
-        X, Y = x[:, 0], x[:, 1]
-        XX, YY, XY = X * X, Y * Y, X * Y
-        r2 = XX + YY
-        n = len(x)
         k = self.coeffs
         nr, tang, prism = c["radial"], c["tangential"], c["prism"]
-        B = np.zeros((2, len(k), n)) if level >= 2 else None
-        Du, Dv = np.zeros(n), np.zeros(n)
-        R, dR = np.zeros(n), np.zeros(n)  # sum k_i r^2i and its derivative wrt r^2
-        rp = np.ones(n)  # r^2(i-1)
-        for i in range(nr):
-            dR += (i + 1) * k[i] * rp
-            rp = rp * r2
-            R += k[i] * rp
-            if level >= 2:
-                B[0, i], B[1, i] = X * rp, Y * rp
+        XX, YY = X * X, Y * Y
+        r2 = XX + YY
+        zero = np.zeros(X.shape)
+        R = dR = zero
         if nr:
-            Du += X * R
-            Dv += Y * R
+            R = np.full(X.shape, k[nr - 1])
+            dR = np.full(X.shape, nr * k[nr - 1]) if nr > 1 else R
+            for i in range(nr - 2, -1, -1):
+                R = R * r2 + k[i]
+                dR = dR * r2 + (i + 1) * k[i]
+            R = R * r2
         if tang:
             p1, p2 = k[nr], k[nr + 1]
-            a, b, d = 3 * XX + YY, 2 * XY, XX + 3 * YY
-            Du += p1 * a + p2 * b
-            Dv += p1 * b + p2 * d
-            if level >= 2:
-                B[0, nr], B[1, nr], B[0, nr + 1], B[1, nr + 1] = a, b, b, d
-        if prism:
-            s1, s2 = k[-2], k[-1]
-            Du += s1 * r2
-            Dv += s2 * r2
-            if level >= 2:
-                B[0, -2], B[1, -1] = r2, r2
+            XY2 = 2 * (X * Y)
+        B = None
+        if level >= 2:
+            B = np.empty((2, len(k)) + X.shape)
+            rp = r2
+            for i in range(nr):
+                if i:
+                    rp = rp * r2
+                np.multiply(X, rp, out=B[0, i])
+                np.multiply(Y, rp, out=B[1, i])
+            if tang:
+                B[0, nr] = 3 * XX + YY
+                B[1, nr] = B[0, nr + 1] = XY2
+                B[1, nr + 1] = XX + 3 * YY
+            if prism:
+                B[0, -2] = B[1, -1] = r2
+                B[1, -2] = B[0, -1] = 0.0
+        D = None
+        if values:
+            Du, Dv = X * R, Y * R
+            if tang:
+                Du += p1 * (3 * XX + YY) + p2 * XY2
+                Dv += p1 * XY2 + p2 * (XX + 3 * YY)
+            if prism:
+                Du += k[-2] * r2
+                Dv += k[-1] * r2
+            D = (Du, Dv)
         if level < 1:
-            return (Du, Dv), None, None
+            return D, None, None
         dR2 = 2 * dR
         J00 = R + XX * dR2
-        J01 = XY * dR2
-        J10 = J01.copy()
         J11 = R + YY * dR2
+        J01 = X * Y * dR2 if nr else zero
         if tang:
             off = 2 * (p1 * Y + p2 * X)
-            J00 += 6 * p1 * X + 2 * p2 * Y
-            J01 += off
-            J10 += off
-            J11 += 2 * p1 * X + 6 * p2 * Y
+            J00 = J00 + (6 * p1) * X + (2 * p2) * Y
+            J11 = J11 + (2 * p1) * X + (6 * p2) * Y
+            J01 = J01 + off
+        J10 = J01
         if prism:
-            J00 += 2 * s1 * X
-            J01 += 2 * s1 * Y
-            J10 += 2 * s2 * X
-            J11 += 2 * s2 * Y
-        return (Du, Dv), (J00, J01, J10, J11), B
+            s1, s2 = k[-2], k[-1]
+            J00 = J00 + (2 * s1) * X
+            J10 = J01 + (2 * s2) * X
+            J01 = J01 + (2 * s1) * Y
+            J11 = J11 + (2 * s2) * Y
+        return D, (J00, J01, J10, J11), B
 
     def delta(self, x, level=2):
         """``delta(x)`` (N,2), ``d delta/dx`` (N,2,2), basis ``d delta/dcoeffs`` (N,2,P).

@@ -15,6 +15,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+import scipy.linalg
 
 from .distortion import DistortionModel, PolynomialModel, inv2x2, matmul2
 from .errors import EstimationError, InputError
@@ -30,8 +31,8 @@ def _valid_pairs(q_d, q_p):
     q_p = np.asarray(q_p, float)
     if q_d.shape != q_p.shape or q_d.ndim != 2 or q_d.shape[1] != 2:
         raise InputError(f"point pairs must both be (N, 2), got {q_d.shape} and {q_p.shape}")
-    ok = np.all(np.isfinite(q_d), 1) & np.all(np.isfinite(q_p), 1)
-    return q_d[ok], q_p[ok]
+    ok = np.isfinite(q_d[:, 0] + q_d[:, 1] + q_p[:, 0] + q_p[:, 1])
+    return (q_d, q_p) if ok.all() else (q_d[ok], q_p[ok])
 
 
 def fit_closed_form(q_d, q_p, model: DistortionModel) -> DistortionModel:
@@ -45,13 +46,37 @@ def fit_closed_form(q_d, q_p, model: DistortionModel) -> DistortionModel:
     P = len(model.param_names)
     if 2 * len(src) < P:
         raise EstimationError(f"closed form needs at least {P} equations, got {2 * len(src)}")
-    zero = model.identity_like()
-    g0, _, B = zero._g((src - model.centre) / model.scale)  # g at zero coefficients, basis dg/dk
-    # model: dst = c + S (g0 + B k) for the linear part (exact for the polynomial model)
-    rhs = ((dst - model.centre) / model.scale - g0).reshape(-1)
-    A = B.reshape(-1, P)
-    k, *_ = np.linalg.lstsq(A, rhs, rcond=None)
-    return model.with_coeffs(k)
+    x = (src - model.centre) / model.scale
+    y = (dst - model.centre) / model.scale
+    if isinstance(model, PolynomialModel):  # dst = c + S (x - B k): the basis, component-major
+        _, _, B = model._delta_parts(x, 2)
+        A = [-B[0].T, -B[1].T]
+        rhs = [y[:, 0] - x[:, 0], y[:, 1] - x[:, 1]]
+    else:  # model: dst = c + S (g0 + B k) for the linear part
+        g0, _, B = model.identity_like()._g(x)  # g at zero coefficients, basis dg/dk
+        A = [B[:, 0], B[:, 1]]
+        rhs = [y[:, 0] - g0[:, 0], y[:, 1] - g0[:, 1]]
+    return model.with_coeffs(_least_squares(A, rhs))
+
+
+def _least_squares(A_parts, b_parts):
+    """``argmin |A k - b|`` for ``A``, ``b`` given as row blocks (lists of (n_i, P) and (n_i,)):
+    normal equations on equilibrated columns plus one step of iterative refinement (as accurate
+    as a QR solve while cond(A) is far below 1e8; the closed forms here are ~1e2-1e4)."""
+    P = A_parts[0].shape[1]
+    N = sum(A.T @ A for A in A_parts)
+    d = np.sqrt(np.maximum(np.diag(N), 1e-300))
+    Ns = N / np.outer(d, d)
+    try:
+        c = scipy.linalg.cho_factor(Ns, check_finite=False)
+    except np.linalg.LinAlgError:  # rank-deficient (degenerate points): minimum-norm solution
+        A, b = np.vstack(A_parts), np.concatenate(b_parts)
+        return np.linalg.lstsq(A, b, rcond=None)[0]
+    k = np.zeros(P)
+    for _ in range(2):  # the solve, then one refinement on the residual
+        g = sum(A.T @ (b - A @ k) for A, b in zip(A_parts, b_parts))
+        k = k + scipy.linalg.cho_solve(c, g / d, check_finite=False) / d
+    return k
 
 
 def centre_barrier(theta_centre, image_size, weight=1e3):
@@ -230,8 +255,10 @@ class _FirstOrderTransfer:
     ``r = W (q_p - U(q_obs))`` with ``W = (dU/dq at q_obs)^-1``.
 
     Its exact theta-derivative is ``-W (dU/dtheta + (dJ_U/dtheta) r)``, and the bracket is
-    ``dU/dtheta`` evaluated at ``q_obs + r`` up to a term in r^2 times the third derivative of U
-    (U is a polynomial: about 1e-7 relative at corner-noise residuals): one evaluation.
+    ``dU/dtheta`` evaluated at ``q_obs + r`` up to a term in r^2 times the third derivative of U:
+    one evaluation. Measured on the hard lens with ~1 px residuals: within 2e-4 of each column's
+    largest entry (tests/test_refine.py): an approximate Jacobian, which changes the LM's steps
+    slightly but not the point it converges to.
     """
 
     def __init__(self, m, q_obs, q0=None):

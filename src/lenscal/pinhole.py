@@ -14,7 +14,7 @@ import numpy as np
 
 from .errors import EstimationError
 
-__all__ = ["project", "project_jacobians", "project_views", "rodrigues", "calibrate_pinhole", "PinholeResult", "solve_pnp",
+__all__ = ["project", "project_jacobians", "project_views", "rodrigues", "rotation_left_jacobian", "calibrate_pinhole", "PinholeResult", "solve_pnp",
            "homography_from_pose", "fit_homography", "apply_homography", "zhang_closed_form",
            "pose_from_homography", "refine_pinhole", "calibrate_from_homographies", "fit_homographies_dlt"]
 
@@ -66,6 +66,22 @@ def rodrigues(rvecs, jacobian=False):
     if small.any():
         dR[small] = _skew(np.eye(3))[None]
     return R, dR
+
+
+def rotation_left_jacobian(rvecs):
+    """Left Jacobians (V, 3, 3) of SO(3) at Rodrigues vectors ``rvecs`` (V, 3):
+    ``R(v + dv) = exp([J_l dv]x) R(v)`` to first order, so ``d (R p) / d v = -[R p]x J_l``;
+    ``J_l = I + (1 - cos t)/t^2 [v]x + (t - sin t)/t^3 [v]x^2``, ``t = |v|`` (Taylor series below
+    t = 1e-3, error ~t^4/720)."""
+    v = np.asarray(rvecs, float).reshape(-1, 3)
+    t2 = np.sum(v * v, axis=1)
+    t = np.sqrt(t2)
+    small = t < 1e-3
+    ts = np.where(small, 1.0, t)
+    a = np.where(small, 0.5 - t2 / 24, (1 - np.cos(ts)) / ts ** 2)
+    b = np.where(small, 1 / 6 - t2 / 120, (ts - np.sin(ts)) / ts ** 3)
+    Vx = _skew(v)
+    return np.eye(3) + a[:, None, None] * Vx + b[:, None, None] * (Vx @ Vx)
 
 
 def _skew(w):
@@ -142,28 +158,35 @@ def fit_homographies_dlt(p_src, q_views) -> np.ndarray:
     all views at once (one batched 9x9 eigen-solve). Returns (V, 3, 3) with H[2, 2] = 1."""
     q = np.asarray(q_views, float)
     V, N, _ = q.shape
-    ok = np.all(np.isfinite(q), axis=2)
-    if np.any(ok.sum(1) < 4):
+    ok = np.isfinite(q[..., 0] + q[..., 1])
+    cnt = ok.sum(1)
+    if np.any(cnt < 4):
         raise EstimationError("a homography needs at least 4 points in every view")
     p = np.asarray(p_src, float)
     pm = p.mean(0)
     ps = np.sqrt(2) / max(np.sqrt(np.mean(np.sum((p - pm) ** 2, 1))), 1e-300)
     Tp = np.array([[ps, 0, -ps * pm[0]], [0, ps, -ps * pm[1]], [0, 0, 1]])
-    qz = np.where(ok[..., None], q, 0.0)
-    cnt = ok.sum(1)
-    qm = qz.sum(1) / cnt[:, None]
-    qs = np.sqrt(2) / np.maximum(np.sqrt(np.sum(np.where(ok[..., None], (q - qm[:, None]) ** 2, 0), (1, 2)) / cnt), 1e-300)
-    a = (p[None, :, 0] - pm[0]) * ps
-    b = (p[None, :, 1] - pm[1]) * ps
-    a = np.broadcast_to(a, (V, N))
-    b = np.broadcast_to(b, (V, N))
-    u = (qz[..., 0] - qm[:, 0, None]) * qs[:, None]
-    v = (qz[..., 1] - qm[:, 1, None]) * qs[:, None]
     w = ok.astype(float)
-    one, zero = np.ones_like(a), np.zeros_like(a)
-    r1 = np.stack([a, b, one, zero, zero, zero, -u * a, -u * b, -u], -1) * w[..., None]
-    r2 = np.stack([zero, zero, zero, a, b, one, -v * a, -v * b, -v], -1) * w[..., None]
-    M = r1.transpose(0, 2, 1) @ r1 + r2.transpose(0, 2, 1) @ r2
+    qz = np.where(ok[..., None], q, 0.0)
+    qm = qz.sum(1) / cnt[:, None]
+    d = (qz - qm[:, None]) * w[..., None]
+    qs = np.sqrt(2) / np.maximum(np.sqrt(np.einsum("vnc,vnc->v", d, d) / cnt), 1e-300)
+    # M = sum_i r1 r1' + r2 r2' with r1 = (s, 0, -u s), r2 = (0, s, -v s), s = (a, b, 1): its
+    # blocks are moments sum w_i f_i s s' of the 6 monomials of s s' (shared by every view, the
+    # board is one template) with the per-view weights f = 1, u, v, u^2 + v^2 (one matmul)
+    a = (p[:, 0] - pm[0]) * ps
+    b = (p[:, 1] - pm[1]) * ps
+    mono = np.column_stack([a * a, a * b, a, b * b, b, np.ones(N)])  # (N, 6)
+    u = d[..., 0] * qs[:, None]
+    v = d[..., 1] * qs[:, None]
+    f = np.stack([w, u, v, u * u + v * v], axis=1)  # (V, 4, N)
+    mom = f @ mono  # (V, 4, 6)
+    sym = mom[..., [0, 1, 2, 1, 3, 4, 2, 4, 5]].reshape(V, 4, 3, 3)  # each moment as a 3x3 s s'
+    M = np.zeros((V, 9, 9))
+    M[:, 0:3, 0:3] = M[:, 3:6, 3:6] = sym[:, 0]
+    M[:, 0:3, 6:9] = M[:, 6:9, 0:3] = -sym[:, 1]
+    M[:, 3:6, 6:9] = M[:, 6:9, 3:6] = -sym[:, 2]
+    M[:, 6:9, 6:9] = sym[:, 3]
     _, vecs = np.linalg.eigh(M)
     Hn = vecs[:, :, 0].reshape(V, 3, 3)
     Tq_inv = np.zeros((V, 3, 3))

@@ -6,6 +6,11 @@ extra degrees of freedom per view), which matters at high noise. Residual
 ``D_theta(pi(K, R_j, t_j, p)) - q_obs`` in pixels; D is the model's distort direction with the
 implicit-function Jacobians; pi the pinhole projection (zero skew). Same centre prior and barrier
 as the homography fit.
+
+Two evaluations of that residual: the first-order transfer (default, the polynomial model:
+:class:`_PaddedProblem`, all views in batched array operations, the normal equations in three
+batched products) and the exact one (``exact=True`` or a distort-direction model: Newton
+inverse per point, :class:`lenscal.lm.BlockJacobian`).
 """
 from __future__ import annotations
 
@@ -13,11 +18,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .distortion import DistortionModel, matmul2
-from .fit import (_ExactTransfer, _FirstOrderTransfer, _schur_theta, _valley_parameterisation, centre_terms,
+from .distortion import DistortionModel, PolynomialModel, matmul2
+from .fit import (_ExactTransfer, _schur_theta, _valley_parameterisation, centre_terms,
                   theta_uncertainty)
 from .lm import BlockJacobian, levenberg_marquardt
-from .pinhole import project_views
+from .pinhole import project_views, rodrigues, rotation_left_jacobian
 
 __all__ = ["refine_full", "FullRefinement"]
 
@@ -29,6 +34,205 @@ class FullRefinement:
     rvecs: np.ndarray
     tvecs: np.ndarray
     diagnostics: dict
+
+
+class _PaddedProblem:
+    """The refinement's residual and Jacobian for the polynomial model with the first-order
+    transfer, vectorised over views: every view is padded to the whole board (corners it misses
+    weigh 0), arrays are (V, n) per component, and the Jacobian is kept component-major as
+    ``G`` (V, ng, 2, n) (the shared columns: fx, fy, cx, cy, then the internal distortion
+    parameters) and ``L`` (V, 6, 2, n) (the view's rvec, tvec), so that the normal equations are
+    three batched matrix products. The residual handed to the LM is the compact one,
+    ``(N, 2).ravel()`` over the observed corners in view order (as the generic path's).
+
+    Residual ``r = W (q_p - U(q_obs))``, ``W = (dU/dq at q_obs)^-1`` (see
+    :class:`lenscal.fit._FirstOrderTransfer`), ``q_p = K pi(R_j p + t_j)``; derivatives:
+    ``dr/dq_p = W``; ``d(R p)/d rvec = -[R p]x J_l`` (:func:`lenscal.pinhole.rotation_left_jacobian`);
+    ``dr/dtheta = -W dU/dtheta`` at ``q_obs + r``.
+    """
+
+    def __init__(self, q_views, p_board, masks, fill):
+        self.V, self.n = len(q_views), len(p_board)
+        ok = np.stack(masks)
+        self.full = bool(ok.all())
+        self.mask = ok.astype(float)
+        q = np.where(ok[..., None], np.stack([np.asarray(v, float) for v in q_views]), np.asarray(fill, float))
+        self.qx, self.qy = np.ascontiguousarray(q[..., 0]), np.ascontiguousarray(q[..., 1])
+        self.p = np.ascontiguousarray(np.asarray(p_board, float).T)  # (3, n)
+        v, i = np.nonzero(ok)
+        base = v * 2 * self.n + i  # compact (point, coordinate) -> padded (V, 2, n) index
+        self.gather = None if self.full else np.column_stack([base, base + self.n]).ravel()
+
+    def transfer(self, m):
+        """``W`` (w00, w01, w10, w11), zero where a corner is missing, and ``U(q_obs)`` for model
+        ``m``; None where not finite."""
+        S, c = m.scale, m.centre
+        (Du, Dv), (J00, J01, J10, J11), _ = m._delta_xy((self.qx - c[0]) / S[0], (self.qy - c[1]) / S[1], 1)
+        rho = S[0] / S[1]
+        a, b, cc, d = 1 - J00, -J01 * rho, -J10 / rho, 1 - J11
+        idet = self.mask / (a * d - b * cc)
+        W = (d * idet, -b * idet, -cc * idet, a * idet)
+        ux, uy = self.qx - S[0] * Du, self.qy - S[1] * Dv
+        if not (np.all(np.isfinite(idet)) and np.all(np.isfinite(ux)) and np.all(np.isfinite(uy))):
+            return None
+        return W, ux, uy
+
+    def project(self, K, rvecs, tvecs, tr):
+        """Residual state at (K, poses) with transfer ``tr``: the padded residuals (V, 2, n) and
+        what the Jacobian needs."""
+        R, _ = rodrigues(rvecs)
+        Rp = R @ self.p  # (V, 3, n)
+        Z = Rp[:, 2] + tvecs[:, 2, None]
+        if not self.full:
+            Z = np.where(self.mask > 0, Z, 1.0)
+        iz = 1.0 / Z
+        x, y = (Rp[:, 0] + tvecs[:, 0, None]) * iz, (Rp[:, 1] + tvecs[:, 1, None]) * iz
+        (w00, w01, w10, w11), ux, uy = tr
+        dx, dy = K[0, 0] * x + (K[0, 2] - ux), K[1, 1] * y + (K[1, 2] - uy)
+        r = np.empty((self.V, 2, self.n))
+        np.add(w00 * dx, w01 * dy, out=r[:, 0])
+        np.add(w10 * dx, w11 * dy, out=r[:, 1])
+        return {"r": r, "Rp": Rp, "iz": iz, "x": x, "y": y}
+
+    def compact(self, r_pad):
+        """The LM's residual vector (2N,) from the padded (V, 2, n) one."""
+        if self.full:
+            return r_pad.transpose(0, 2, 1).ravel()
+        return r_pad.ravel()[self.gather]
+
+    def jacobian(self, K, rvecs, m, theta_jac, tr, st, extra):
+        """The :class:`_PaddedJacobian` at the state ``st`` of :meth:`project`."""
+        (w00, w01, w10, w11), _, _ = tr
+        V, n = self.V, self.n
+        x, y, iz, Rp, r = st["x"], st["y"], st["iz"], st["Rp"], st["r"]
+        nth, nf = theta_jac.shape
+        H = np.empty((V, 10 + nf, 2, n))
+        G, L = H[:, :4 + nf], H[:, 4 + nf:]
+        Jl_T = rotation_left_jacobian(rvecs).transpose(0, 2, 1)
+        fx, fy = K[0, 0], K[1, 1]
+        cross = np.empty((V, 3, n))
+        tmp = np.empty((V, n))
+        for c, (wa, wb) in enumerate(((w00, w01), (w10, w11))):
+            G[:, 0, c], G[:, 1, c], G[:, 2, c], G[:, 3, c] = wa * x, wb * y, wa, wb
+            a, b = wa * (fx * iz), wb * (fy * iz)
+            cz = -(a * x + b * y)
+            L[:, 3, c], L[:, 4, c], L[:, 5, c] = a, b, cz
+            for k, (i, j, u, v) in enumerate(((1, 2, cz, b), (2, 0, a, cz), (0, 1, b, a))):
+                np.multiply(Rp[:, i], u, out=cross[:, k])  # (R p) x (a, b, cz)
+                np.subtract(cross[:, k], np.multiply(Rp[:, j], v, out=tmp), out=cross[:, k])
+            np.matmul(Jl_T, cross, out=L[:, 0:3, c])
+        # dr/dtheta = -W dU/dtheta at q_obs + r: coefficients -S_a B[a], centre S_a/S_b dDelta_a/dx_b;
+        # written straight into G when every theta is free, then the internal parameters' Jacobian
+        S, cen = m.scale, m.centre
+        _, (J00, J01, J10, J11), B = m._delta_xy((self.qx + r[:, 0] - cen[0]) / S[0],
+                                                 (self.qy + r[:, 1] - cen[1]) / S[1], 2, values=False)
+        rho = S[0] / S[1]
+        P = B.shape[1]
+        Gi = G[:, 4:]
+        Gt = Gi if nf == nth else np.empty((V, nth, 2, n))
+        for c, (wa, wb) in enumerate(((w00, w01), (w10, w11))):
+            sa, sb = wa * S[0], wb * S[1]
+            for i in range(P):
+                np.add(np.multiply(sa, B[0, i], out=tmp), sb * B[1, i], out=Gt[:, i, c])
+            Gt[:, P, c] = -(wa * J00 + wb * (J10 / rho))
+            Gt[:, P + 1, c] = -(wa * (J01 * rho) + wb * J11)
+        _apply_parameter_jacobian(Gt, theta_jac, Gi)
+        return _PaddedJacobian(H, 4 + nf, r, self, extra)
+
+
+def _apply_parameter_jacobian(Gt, T, out):
+    """The chain rule to internal parameters over axis 1 of (V, k, 2, n) arrays:
+    ``out[:, i] = sum_k T[k, i] Gt[:, k]``. ``out is Gt`` (square ``T``, in place): only the
+    columns where ``T`` differs from the identity change (a few for
+    :func:`lenscal.fit._valley_parameterisation`); otherwise ``T`` selects columns (fixed centre)."""
+    if out is not Gt:
+        sel = [int(np.flatnonzero(T[:, i])[0]) for i in range(T.shape[1])]
+        if not np.array_equal(T, np.eye(T.shape[0])[:, sel]):
+            raise ValueError("a non-square parameter Jacobian must be a column selection")
+        out[...] = Gt[:, sel]
+        return
+    E = T - np.eye(len(T))
+    targets = np.flatnonzero(np.any(E != 0, axis=0))
+    off = E[np.ix_(targets, targets)]
+    src = Gt.copy() if np.any(off[~np.eye(len(targets), dtype=bool)] != 0) else Gt  # a changed column feeds another
+    for i in targets:
+        acc = src[:, i] * T[i, i]
+        for k in np.flatnonzero(E[:, i]):
+            if k != i:
+                acc += T[k, i] * src[:, k]
+        out[:, i] = acc
+
+
+@dataclass(frozen=True)
+class _PaddedJacobian:
+    """``[G | blockdiag(L_j)]`` of :class:`_PaddedProblem` (plus dense ``extra`` rows at the end)
+    for the LM, stored per view as one array ``H`` (V, ng + 6, 2, n) = ``[G_j; L_j]`` (component-
+    major): ``normal(r, w)`` is one batched product ``H_j H_j^T``; ``toarray()`` for tests."""
+
+    H: np.ndarray
+    ng: int
+    r_pad: np.ndarray
+    problem: _PaddedProblem
+    extra: np.ndarray | None
+
+    @property
+    def G(self):
+        return self.H[:, :self.ng]
+
+    @property
+    def L(self):
+        return self.H[:, self.ng:]
+
+    @property
+    def shape(self):
+        M = int(self.problem.mask.sum()) * 2
+        return (M + (0 if self.extra is None else len(self.extra)), self.ng + 6 * self.problem.V)
+
+    def normal(self, r, w=None):
+        """``(J^T W J, J^T W r)``; ``r`` is the compact residual of the state this Jacobian was
+        taken at (its padded copy is used), ``w`` per-residual weights (compact) or None."""
+        V, ng, n = self.problem.V, self.ng, self.problem.n
+        H = self.H.reshape(V, ng + 6, 2 * n)
+        M = self.shape[0] - (0 if self.extra is None else len(self.extra))
+        Hw = H
+        if w is not None:
+            if self.problem.full:
+                wp = w[:M].reshape(V, n, 2).transpose(0, 2, 1).reshape(V, 1, 2 * n)
+            else:
+                wp = np.zeros(V * 2 * n)
+                wp[self.problem.gather] = w[:M]
+                wp = wp.reshape(V, 1, 2 * n)
+            Hw = H * wp
+        B = Hw @ H.transpose(0, 2, 1)  # (V, ng + 6, ng + 6): [[G G', G L'], [L G', L L']] per view
+        b = (Hw @ self.r_pad.reshape(V, 2 * n, 1))[..., 0]  # (V, ng + 6)
+        N = ng + 6 * V
+        A = np.zeros((N, N))
+        A[:ng, :ng] = B[:, :ng, :ng].sum(0)
+        A[:ng, ng:] = B[:, :ng, ng:].transpose(1, 0, 2).reshape(ng, 6 * V)
+        A[ng:, :ng] = A[:ng, ng:].T
+        blocks = np.zeros((V, 6, V, 6))
+        blocks[np.arange(V), :, np.arange(V), :] = B[:, ng:, ng:]
+        A[ng:, ng:] = blocks.reshape(6 * V, 6 * V)
+        g = np.concatenate([b[:, :ng].sum(0), b[:, ng:].ravel()])
+        if self.extra is not None:
+            E = self.extra
+            we = np.ones(len(E)) if w is None else w[M:]
+            A += (E.T * we) @ E
+            g += (E.T * we) @ r[M:]
+        return A, g
+
+    def toarray(self) -> np.ndarray:
+        """The dense Jacobian in the LM's (compact) residual order."""
+        V, ng, n = self.problem.V, self.ng, self.problem.n
+        J = np.zeros((V, 2, n, ng + 6 * V))
+        J[..., :ng] = self.G.transpose(0, 2, 3, 1)
+        for j in range(V):
+            J[j, :, :, ng + 6 * j: ng + 6 * (j + 1)] = self.L[j].transpose(1, 2, 0)
+        if self.problem.full:
+            J = J.transpose(0, 2, 1, 3).reshape(V * n * 2, -1)
+        else:
+            J = J.reshape(V * 2 * n, -1)[self.problem.gather]
+        return J if self.extra is None else np.vstack([J, self.extra])
 
 
 def refine_full(q_views, p_board, model: DistortionModel, K, rvecs, tvecs, *, image_size, fix_centre=False,
@@ -58,7 +262,7 @@ def refine_full(q_views, p_board, model: DistortionModel, K, rvecs, tvecs, *, im
     Every residual below 1e-8 px is an exact fit (noise-free simulation) and stops it ("atol"):
     there the parameters along the flat centre valley are as good as the data make them.
     """
-    if model.closed_form != "undistort":
+    if not isinstance(model, PolynomialModel):  # the first-order transfer needs the closed-form undistortion
         exact = True
     p_board = np.asarray(p_board, float)
     masks = [np.all(np.isfinite(q), 1) for q in q_views]
@@ -93,34 +297,50 @@ def refine_full(q_views, p_board, model: DistortionModel, K, rvecs, tvecs, *, im
             full[-2:, 2:4] = -cache["w"] * np.eye(2)
         return r, full
 
-    def residual(x, jac):
+    def residual_first_order(x, jac):
+        Kx, theta, poses = unpack(x)
+        if cache["x"] is None or not np.array_equal(x, cache["x"]):
+            m = model.with_theta(theta)
+            tr = prob.transfer(m)
+            if tr is None:
+                return np.full(2 * N + 2 * (with_barrier + with_prior), np.inf)
+            st = prob.project(Kx, poses[:, :3], poses[:, 3:], tr)
+            cache.update(x=x.copy(), m=m, tr=tr, st=st, r=prob.compact(st["r"]))
+        if jac and with_prior and centre_sigma is not None:  # the prior follows the fit's noise
+            cache["w"] = float(np.sqrt(np.sum(cache["r"] ** 2) / dof)) / centre_sigma
+        re, E = extra(theta, x)
+        r = np.concatenate([cache["r"], re])
+        if not jac:
+            return r
+        return r, prob.jacobian(Kx, poses[:, :3], cache["m"], theta_jac(x[4:4 + nf]), cache["tr"], cache["st"], E)
+
+    def residual_exact(x, jac):
         Kx, theta, poses = unpack(x)
         q_p, dpose, dk = project_views(p_all, starts // 2, Kx, poses[:, :3], poses[:, 3:], jacobian=jac)
-        if cache["x"] is not None and np.array_equal(x, cache["x"]):
-            tr = cache["tr"]
-        else:
-            tr = (_ExactTransfer if exact else _FirstOrderTransfer)(model.with_theta(theta), q_obs, cache["q_d"])
-            res2 = tr.residual(q_p) if tr.ok else None
+        if cache["x"] is None or not np.array_equal(x, cache["x"]):  # else: the trial just taken
+            tr = _ExactTransfer(model.with_theta(theta), q_obs, cache["q_d"])
+            res2 = tr.residual(q_p)
             if res2 is None:
                 return np.full(2 * N + 2 * (with_barrier + with_prior), np.inf)
             cache.update(x=x.copy(), tr=tr, r=res2)
+        tr = cache["tr"]
         if jac and with_prior and centre_sigma is not None:  # the prior follows the fit's noise
             cache["w"] = float(np.sqrt(np.sum(cache["r"] ** 2) / dof)) / centre_sigma
         re, E = extra(theta, x)
         r = np.concatenate([cache["r"].ravel(), re])
         if not jac:
             return r
-        if exact:
-            cache["q_d"] = tr.q_d
-        dD_dq, dD_dth = tr.dres_dqp(), tr.dres_dtheta()
-        KL = matmul2(dD_dq, np.concatenate([dk, dpose], axis=2)).reshape(2 * N, 10)  # one stacked product
-        G = np.concatenate([KL[:, :4], dD_dth.reshape(2 * N, P) @ theta_jac(x[4:4 + nf])], axis=1)
+        cache["q_d"] = tr.q_d  # warm start of the next inverse
+        KL = matmul2(tr.dres_dqp(), np.concatenate([dk, dpose], axis=2)).reshape(2 * N, 10)  # one stacked product
+        G = np.concatenate([KL[:, :4], tr.dres_dtheta().reshape(2 * N, P) @ theta_jac(x[4:4 + nf])], axis=1)
         return r, BlockJacobian(G, KL[:, 4:], starts, E)
 
     x0 = np.concatenate([[K[0, 0], K[1, 1], K[0, 2], K[1, 2]], from_theta(model.theta),
                          np.column_stack([rvecs, tvecs]).ravel()])
-    res = levenberg_marquardt(residual, x0, loss=loss, f_scale=f_scale, loss_group=2, max_iter=max_iter,
-                              ftol=ftol, xtol=1e-10, gtol=1e-10, atol=1e-8, lambda0=1e-6)
+    if not exact:
+        prob = _PaddedProblem(q_views, p_board, masks, model.centre)
+    res = levenberg_marquardt(residual_exact if exact else residual_first_order, x0, loss=loss, f_scale=f_scale,
+                              loss_group=2, max_iter=max_iter, ftol=ftol, xtol=1e-10, gtol=1e-10, atol=1e-8, lambda0=1e-6)
     Kx, theta, poses = unpack(res.x)
     rr = res.residual[:2 * N].reshape(N, 2)
     diag = {"success": res.success, "status": res.status, "message": res.message, "iterations": res.nit,

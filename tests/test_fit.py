@@ -1,0 +1,43 @@
+"""Closed forms of lenscal.fit (eq. 15) against a direct least-squares solve."""
+import numpy as np
+import pytest
+
+from lenscal.distortion import OpenCVModel, PolynomialModel
+from lenscal.fit import fit_closed_form
+
+
+def _pairs(model, rng, n=400):
+    """Distorted points over the image and their exact images under ``model``'s closed form."""
+    src = np.column_stack([rng.uniform(0, 640, n), rng.uniform(0, 480, n)])
+    return src, model.forward(src)
+
+
+@pytest.mark.parametrize("config", [dict(radial=2, tangential=True, prism=False),
+                                    dict(radial=4, tangential=True, prism=True),
+                                    dict(radial=1, tangential=False, prism=False)])
+def test_polynomial_closed_form_is_the_least_squares_solution(config):
+    rng = np.random.default_rng(2)
+    P = config["radial"] + 2 * config["tangential"] + 2 * config["prism"]
+    truth = PolynomialModel(rng.normal(scale=0.01, size=P), centre=(310.0, 250.0), scale=(400.0, 400.0), **config)
+    src, dst = _pairs(truth, rng)
+    template = truth.with_coeffs(np.zeros(P))
+    # exact pairs: the coefficients themselves
+    np.testing.assert_allclose(fit_closed_form(src, dst, template).coeffs, truth.coeffs, rtol=1e-9, atol=1e-12)
+    # noisy pairs, some missing: the least-squares solution of the design matrix
+    noisy = dst + rng.normal(scale=0.5, size=dst.shape)
+    noisy[:7] = np.nan
+    ok = np.isfinite(noisy[:, 0])
+    x = (src[ok] - template.centre) / template.scale
+    _, _, B = template.delta(x)  # (n, 2, P): dst = c + S (x - B k)
+    k_ref = np.linalg.lstsq(-B.reshape(-1, P), ((noisy[ok] - template.centre) / template.scale - x).ravel(),
+                            rcond=None)[0]
+    np.testing.assert_allclose(fit_closed_form(src, noisy, template).coeffs, k_ref, rtol=1e-9, atol=1e-13)
+
+
+def test_opencv_closed_form_is_exact_on_its_own_pairs():
+    rng = np.random.default_rng(3)
+    truth = OpenCVModel([-0.2, 0.05, 1e-3, -2e-3, 0.01], centre=(320.0, 240.0), scale=(500.0, 500.0), n=5)
+    ideal = np.column_stack([rng.uniform(50, 590, 300), rng.uniform(50, 430, 300)])
+    distorted = truth.forward(ideal)
+    fit = fit_closed_form(distorted, ideal, truth.with_coeffs(np.zeros(5)))
+    np.testing.assert_allclose(fit.coeffs, truth.coeffs, rtol=1e-8, atol=1e-12)

@@ -1,0 +1,135 @@
+"""The full refinement's vectorised residual and Jacobian (lenscal.refine._PaddedProblem): against
+an independent per-view evaluation, finite differences, and dense normal equations; and the
+default (first-order) refinement against the exact-transfer one."""
+import numpy as np
+import pytest
+
+from lenscal.distortion import PolynomialModel
+from lenscal.fit import _FirstOrderTransfer
+from lenscal.pinhole import project
+from lenscal.refine import _PaddedProblem, refine_full
+from lenscal.synthetic import simulate
+
+SIZE = (640, 480)
+
+
+def _problem(missing):
+    """Three views of the hard lens, board cut to 10 x 10 corners (a fifth of them missing in two
+    views when ``missing``); the model and pinhole slightly off the truth (residuals of about a
+    pixel: the size the first-order transfer is made for)."""
+    sim = simulate("hard", 0.3, rng=4)
+    rows, cols = sim.train.board.rows, sim.train.board.cols
+    keep = (np.arange(rows)[:, None] % 3 == 0) & (np.arange(cols)[None, :] % 4 == 0)
+    idx = np.flatnonzero(keep.ravel())
+    p3 = sim.train.board.object_points()[idx]
+    rng = np.random.default_rng(0)
+    q_views = []
+    for j in range(3):
+        q = sim.train.views[j].corners[idx].copy()
+        if missing and j > 0:
+            q[rng.random(len(q)) < 0.2] = np.nan
+        q_views.append(q)
+    truth = sim.camera.distortion
+    m = PolynomialModel(truth.coeffs + 2e-4, centre=truth.centre + [0.5, -0.3], scale=truth.scale,
+                        radial=2, tangential=True, prism=False)
+    K = sim.camera.K.copy()
+    K[0, 0] += 0.5
+    K[1, 2] -= 0.3
+    rv = np.array([sim.views[j]["rvec"] for j in range(3)]) + 1e-4
+    tv = np.array([sim.views[j]["tvec"] for j in range(3)]) + 0.05
+    return q_views, p3, m, K, rv, tv
+
+
+@pytest.fixture(scope="module")
+def problem():
+    return _problem(True)
+
+
+def _residual(prob, K, m, rv, tv):
+    tr = prob.transfer(m)
+    st = prob.project(K, rv, tv, tr)
+    return tr, st, prob.compact(st["r"])
+
+
+def test_residual_matches_a_per_view_evaluation(problem):
+    q_views, p3, m, K, rv, tv = problem
+    masks = [np.all(np.isfinite(q), 1) for q in q_views]
+    prob = _PaddedProblem(q_views, p3, masks, m.centre)
+    _, _, r = _residual(prob, K, m, rv, tv)
+    ref = []
+    for j, (q, ok) in enumerate(zip(q_views, masks)):
+        tr = _FirstOrderTransfer(m, q[ok])
+        ref.append(tr.residual(project(p3[ok], K, rv[j], tv[j])))
+    np.testing.assert_allclose(r, np.concatenate(ref).ravel(), rtol=1e-10, atol=1e-9)
+    assert len(r) == 2 * sum(ok.sum() for ok in masks)
+
+
+@pytest.mark.parametrize("missing", [False, True])
+def test_jacobian_by_finite_differences(missing):
+    q_views, p3, m, K, rv, tv = _problem(missing)
+    masks = [np.all(np.isfinite(q), 1) for q in q_views]
+    prob = _PaddedProblem(q_views, p3, masks, m.centre)
+    assert prob.full == (not missing)
+    P = len(m.theta)
+    tr, st, r = _residual(prob, K, m, rv, tv)
+    J = prob.jacobian(K, rv, m, np.eye(P), tr, st, None).toarray()
+    assert J.shape == (len(r), 4 + P + 18)
+
+    def at(x):
+        Kx = np.array([[x[0], 0, x[2]], [0, x[1], x[3]], [0, 0, 1.0]])
+        mx = m.with_theta(x[4:4 + P])
+        pz = x[4 + P:].reshape(3, 6)
+        return _residual(prob, Kx, mx, pz[:, :3], pz[:, 3:])[2]
+
+    x0 = np.concatenate([[K[0, 0], K[1, 1], K[0, 2], K[1, 2]], m.theta, np.column_stack([rv, tv]).ravel()])
+    for i in range(len(x0)):
+        h = 1e-6 * max(1.0, abs(x0[i]))
+        e = np.zeros_like(x0)
+        e[i] = h
+        fd = (at(x0 + e) - at(x0 - e)) / (2 * h)
+        # K and pose columns exact; the distortion columns take dU/dtheta at q_obs + r, which
+        # drops a term in r^2 (2e-4 of the column's largest entry here, ~1 px residuals)
+        rel = 1e-3 if 4 <= i < 4 + P else 1e-7
+        np.testing.assert_allclose(J[:, i], fd, atol=rel * np.max(np.abs(fd)) + 1e-9, err_msg=f"column {i}")
+
+
+def test_normal_equations_match_the_dense_jacobian(problem):
+    q_views, p3, m, K, rv, tv = problem
+    masks = [np.all(np.isfinite(q), 1) for q in q_views]
+    prob = _PaddedProblem(q_views, p3, masks, m.centre)
+    P = len(m.theta)
+    tr, st, r = _residual(prob, K, m, rv, tv)
+    rng = np.random.default_rng(1)
+    extra = rng.normal(size=(2, 4 + P + 18))
+    re = rng.normal(size=2)
+    Jp = prob.jacobian(K, rv, m, rng.normal(size=(P, P)), tr, st, extra)
+    Jd = Jp.toarray()
+    assert Jp.shape == Jd.shape
+    rr = np.concatenate([r, re])
+    for w in (None, rng.uniform(0.1, 1.0, len(rr))):
+        A, g = Jp.normal(rr, w)
+        ww = np.ones(len(rr)) if w is None else w
+        np.testing.assert_allclose(A, (Jd.T * ww) @ Jd, rtol=1e-11, atol=1e-9 * np.abs(A).max())
+        np.testing.assert_allclose(g, (Jd.T * ww) @ rr, rtol=1e-11, atol=1e-9 * np.abs(g).max())
+
+
+def test_first_order_and_exact_refinements_agree():
+    """The default first-order transfer and the exact distorted-image residual reach the same
+    calibration: at sigma = 0.5 px the two fitted fields differ by 2e-4 px RMS (the field error
+    against the truth is 0.13 px) and the costs by 1e-5 relative (the transfer drops terms in r^2)."""
+    from lenscal.evaluate import field_error
+    from lenscal.methods import hmldc
+    sim = simulate("hard", 0.5, rng=2)
+    c = hmldc(sim.train)
+    rv = np.array([c.poses[n]["rvec"] for n in sim.train.names])
+    tv = np.array([c.poses[n]["tvec"] for n in sim.train.names])
+    q_views = [v.corners for v in sim.train.views]
+    p3 = sim.train.board.object_points()
+    kw = dict(image_size=SIZE, centre_prior=((319.5, 239.5), 0.0), centre_sigma=0.02 * np.hypot(*SIZE))
+    first = refine_full(q_views, p3, c.distortion, c.camera_matrix, rv, tv, **kw)
+    exact = refine_full(q_views, p3, c.distortion, c.camera_matrix, rv, tv, exact=True, **kw)
+    assert first.diagnostics["success"] and exact.diagnostics["success"]
+    assert first.diagnostics["cost"] == pytest.approx(exact.diagnostics["cost"], rel=3e-5)
+    assert field_error(first.model, exact.model, SIZE)["rms"] < 1e-3
+    np.testing.assert_allclose(first.K, exact.K, atol=0.02)
+    np.testing.assert_allclose(first.model.centre, exact.model.centre, atol=0.1)
