@@ -476,3 +476,22 @@ def test_secant_model_solves_a_large_residual_problem():
     assert gn.success and np.allclose(gn.x, out.x, rtol=1e-6)
     with pytest.raises(InputError, match="secant"):
         levenberg_marquardt(res, np.array([1.0, 0.1]), secant=True, loss="huber")
+
+
+def test_shrink_on_reject_spends_fewer_evaluations():
+    """With a tiny starting damping the first Gauss-Newton steps on Rosenbrock are rejected;
+    ``shrink_on_reject`` raises the damping by solves alone until the step halves, so it reaches
+    the same minimum with fewer residual evaluations (and never more trial steps)."""
+    runs = {}
+    for shrink in (False, True):
+        trace = []
+        runs[shrink] = (levenberg_marquardt(rosenbrock, [-1.2, 1.0], max_iter=500, lambda0=1e-9, trace=trace,
+                                            shrink_on_reject=shrink), trace)
+    for res, _ in runs.values():
+        assert res.success
+        np.testing.assert_allclose(res.x, [1.0, 1.0], atol=1e-9)
+    plain, shrunk = runs[False][0], runs[True][0]
+    assert shrunk.nfev < plain.nfev
+    # fewer rejected trials: no near-repeats of a step that failed
+    rejected = [t for t in runs[True][1] if not t[2] < t[1]]
+    assert rejected and len(rejected) < len([t for t in runs[False][1] if not t[2] < t[1]])

@@ -226,9 +226,14 @@ def _secant_update(S, s, ysh, y):
     return S
 
 
+def _dnorm(dx, D):
+    return float(np.sqrt(dx @ (D * dx)))
+
+
 def levenberg_marquardt(residual, x0, *, loss="linear", f_scale=1.0, loss_group=1, max_iter=100,
                         ftol=1e-12, xtol=1e-12, gtol=1e-10, atol=0.0, lambda0=1e-4, linear_solver=None,
-                        callback=None, trace=None, return_normal=True, secant=False) -> LMResult:
+                        callback=None, trace=None, return_normal=True, secant=False,
+                        shrink_on_reject=False) -> LMResult:
     """Minimise ``0.5 * sum(rho(r(x)^2))`` by Levenberg-Marquardt (see the module docstring).
 
     ``linear_solver(A, b) -> x or None`` replaces :func:`solve_normal` (e.g. a Schur complement).
@@ -246,6 +251,11 @@ def levenberg_marquardt(residual, x0, *, loss="linear", f_scale=1.0, loss_group=
     predicted the last actual decrease better. On a flat valley with noise-level residuals J^T J
     misjudges the curvature by tens of percent and Gauss-Newton crawls (gain ~0.35 for tens of
     iterations); the augmented model converges in a few.
+    ``shrink_on_reject=True`` (assembled normal equations): after a rejected step the damping is
+    raised (Nielsen's schedule, solves only) until the next step is at most half the rejected
+    one's length in the D-norm, as a trust-region method would shrink its radius. Without it,
+    a rejection at a tiny damping retries nearly the same step several times (each a residual
+    evaluation) before the damping reaches the scale of the direction that failed.
     """
     if not isinstance(loss, str) or loss not in LOSSES:
         raise InputError(f"unknown loss {loss!r}; expected one of {', '.join(LOSSES)}")
@@ -280,6 +290,7 @@ def levenberg_marquardt(residual, x0, *, loss="linear", f_scale=1.0, loss_group=
     D = np.maximum(dA, 1e-12)
     S = np.zeros((len(x), len(x))) if secant else None
     use_aug = False
+    rejected_norm = None
     lam = lambda0
     nu = 2.0
     status, message = "max_iter", f"stopped after max_iter={max_iter} iterations"
@@ -301,6 +312,15 @@ def levenberg_marquardt(residual, x0, *, loss="linear", f_scale=1.0, loss_group=
                 pass
         if not aug:
             dx = J.damped_solve(lam * D, -g) if A is None else solve(_add_diag(A, lam * D), -g)
+            if shrink_on_reject and rejected_norm is not None and A is not None:
+                # after a rejection, raise the damping until the step is at most half as long (in
+                # the D-norm) as the rejected one: solves only, no trial evaluations of nearly the
+                # same step (with a tiny damping, doubling it barely changes the step)
+                while dx is not None and _dnorm(dx, D) > 0.5 * rejected_norm and lam < 1e16:
+                    lam *= nu
+                    nu *= 2
+                    dx = solve(_add_diag(A, lam * D), -g)
+        rejected_norm = None
         if dx is None:
             lam *= nu
             nu *= 2
@@ -351,6 +371,7 @@ def levenberg_marquardt(residual, x0, *, loss="linear", f_scale=1.0, loss_group=
             status, message = "ftol", "predicted and actual relative cost decrease below ftol"
             break
         else:
+            rejected_norm = _dnorm(dx, D)
             lam *= nu
             nu *= 2
             if lam > 1e16:

@@ -39,11 +39,11 @@ class FullRefinement:
 class _PaddedProblem:
     """The refinement's residual and Jacobian for the polynomial model with the first-order
     transfer, vectorised over views: every view is padded to the whole board (corners it misses
-    weigh 0), arrays are (V, n) per component, and the Jacobian is kept component-major as
-    ``G`` (V, ng, 2, n) (the shared columns: fx, fy, cx, cy, then the internal distortion
-    parameters) and ``L`` (V, 6, 2, n) (the view's rvec, tvec), so that the normal equations are
-    three batched matrix products. The residual handed to the LM is the compact one,
-    ``(N, 2).ravel()`` over the observed corners in view order (as the generic path's).
+    weigh 0), arrays are (V, n) per component, and the Jacobian is kept component-major in one
+    array ``H`` (V, ng + 6, 2, n): the shared columns ``G`` (fx, fy, cx, cy, then the internal
+    distortion parameters) and the view's own ``L`` (rvec, tvec), so that the normal equations
+    are one batched matrix product. The residual handed to the LM is the compact one,
+    ``(N, 2).ravel()`` over the observed corners in view order (as the exact path's).
 
     Residual ``r = W (q_p - U(q_obs))``, ``W = (dU/dq at q_obs)^-1`` (see
     :class:`lenscal.fit._FirstOrderTransfer`), ``q_p = K pi(R_j p + t_j)``; derivatives:
@@ -340,7 +340,8 @@ def refine_full(q_views, p_board, model: DistortionModel, K, rvecs, tvecs, *, im
     if not exact:
         prob = _PaddedProblem(q_views, p_board, masks, model.centre)
     res = levenberg_marquardt(residual_exact if exact else residual_first_order, x0, loss=loss, f_scale=f_scale,
-                              loss_group=2, max_iter=max_iter, ftol=ftol, xtol=1e-10, gtol=1e-10, atol=1e-8, lambda0=1e-6)
+                              loss_group=2, max_iter=max_iter, ftol=ftol, xtol=1e-10, gtol=1e-10, atol=1e-8, lambda0=1e-6,
+                              shrink_on_reject=True)
     Kx, theta, poses = unpack(res.x)
     rr = res.residual[:2 * N].reshape(N, 2)
     diag = {"success": res.success, "status": res.status, "message": res.message, "iterations": res.nit,
