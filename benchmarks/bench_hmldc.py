@@ -5,7 +5,7 @@
 Prints markdown tables: (1) seconds (wall and CPU, best of --repeat) for 15 views x 1120 corners
 of simulate(level, sigma, rng=0), with the ratios to cv2.calibrateCamera (k1 k2 p1 p2, OpenCV's
 default termination) on the same points in the same process; (1b) the wall ratio over seeds
-0..time-seeds-1 (median, max) and hmldc's refinement iterations (median, max): the soft lens's
+0..time-seeds-1 (median, max) and the refinement's LM trial steps (median, max): the soft lens's
 flat centre valley makes the iteration count vary from data set to data set; (2) field error
 (residual distortion over a 33x25 grid of the whole image after removing the best homography,
 px RMS) for hard sigma=0.1 and soft sigma=0.5, mean over seeds; (3) noise-free parameter errors.
@@ -47,6 +47,24 @@ def best_time(fn, repeat):
     return min(walls), min(cpus), out
 
 
+def time_over_seeds(a):
+    """Table (1b): the wall ratio and refinement iterations over seeds 0..a.time_seeds-1."""
+    print()
+    print(f"| data, seeds 0-{a.time_seeds - 1} | wall ratio hmldc / cv2.calibrateCamera: median | max | "
+          f"LM trial steps: median | max |")
+    print("|---|---|---|---|---|")
+    for level, sigma in (("hard", 0.1), ("soft", 0.5), ("hard", 0.5), ("hard", 1.0), ("soft", 0.1), ("soft", 1.0)):
+        ratios, its = [], []
+        for seed in range(a.time_seeds):
+            sim = simulate(level, sigma, rng=seed)
+            w_cv = best_time(lambda: opencv(sim), a.repeat)[0]
+            w, _, c = best_time(lambda: hmldc(sim.train), a.repeat)
+            ratios.append(w / w_cv)
+            its.append(c.diagnostics["refine"]["iterations"])
+        print(f"| {level} {sigma} | {np.median(ratios):.2f} | {np.max(ratios):.2f} | {np.median(its):.0f} | "
+              f"{np.max(its)} |")
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--seeds", type=int, default=5)
@@ -62,20 +80,8 @@ def main():
         for name, opts in (("hmldc (default, refine=full)", {}), ("hmldc refine=none", {"refine": "none"})):
             w, c, _ = best_time(lambda: hmldc(sim.train, **opts), a.repeat)
             print(f"| {level} {sigma} | {name} | {w:.3f} | {c:.3f} | {w / w_cv:.2f} | {c / c_cv:.2f} |")
-    print()
-    print(f"| data, seeds 0-{a.time_seeds - 1} | wall ratio hmldc / cv2.calibrateCamera: median | max | "
-          f"refinement iterations: median | max |")
-    print("|---|---|---|---|---|")
-    for level, sigma in (("hard", 0.1), ("soft", 0.5), ("hard", 0.5), ("hard", 1.0), ("soft", 0.1), ("soft", 1.0)):
-        ratios, its = [], []
-        for seed in range(a.time_seeds):
-            sim = simulate(level, sigma, rng=seed)
-            w_cv = best_time(lambda: opencv(sim), a.repeat)[0]
-            w, _, c = best_time(lambda: hmldc(sim.train), a.repeat)
-            ratios.append(w / w_cv)
-            its.append(c.diagnostics["refine"]["iterations"])
-        print(f"| {level} {sigma} | {np.median(ratios):.2f} | {np.max(ratios):.2f} | {np.median(its):.0f} | "
-              f"{np.max(its)} |")
+    if a.time_seeds > 0:
+        time_over_seeds(a)
     print()
     print(f"| level, sigma | hmldc field RMS px | hmldc refine=none | OpenCV k1k2p1p2 | hmldc / OpenCV |  (mean of {a.seeds} seeds)")
     print("|---|---|---|---|---|")

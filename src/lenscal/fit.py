@@ -358,9 +358,10 @@ def fit_homography_constrained(q_views, p_board, model: DistortionModel, H0, *, 
     ``exact=False`` (default) uses the first-order transfer of that residual,
     ``J_U(q_obs)^-1 (H_j p - U(q_obs))`` (U the closed-form undistortion, see
     :class:`_FirstOrderTransfer`): it equals the exact distorted-image residual up to
-    O(residual^2 x curvature of D), about 1e-6 px at corner noise levels, vanishes exactly on
-    noise-free data, and needs no iterative inverse; ``exact=True`` evaluates ``D(H_j p)`` by the
-    Newton inverse (:class:`_ExactTransfer`).
+    O(residual^2 x curvature of D) (measured at the fitted hard-lens solution: 2e-4 px RMS,
+    4e-3 px max at sigma = 0.5 px; 9e-4 / 1.5e-2 px at sigma = 1: a thousandth of the noise),
+    vanishes exactly on noise-free data, and needs no iterative inverse; ``exact=True``
+    evaluates ``D(H_j p)`` by the Newton inverse (:class:`_ExactTransfer`).
 
     Solved by variable projection: LM runs over the distortion parameters only, and for every
     trial distortion each view's homography is re-solved (Gauss-Newton, warm-started, at most

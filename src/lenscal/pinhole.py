@@ -14,8 +14,8 @@ import numpy as np
 
 from .errors import EstimationError
 
-__all__ = ["project", "project_jacobians", "project_views", "rodrigues", "rotation_left_jacobian", "calibrate_pinhole", "PinholeResult", "solve_pnp",
-           "homography_from_pose", "fit_homography", "apply_homography", "zhang_closed_form",
+__all__ = ["project", "project_jacobians", "project_views", "rodrigues", "rotation_left_jacobian",
+           "calibrate_pinhole", "PinholeResult", "solve_pnp", "homography_from_pose", "fit_homography", "apply_homography", "zhang_closed_form",
            "pose_from_homography", "refine_pinhole", "calibrate_from_homographies", "fit_homographies_dlt"]
 
 _ZERO_DIST_FLAGS = (cv2.CALIB_FIX_K1 | cv2.CALIB_FIX_K2 | cv2.CALIB_FIX_K3 | cv2.CALIB_FIX_K4
