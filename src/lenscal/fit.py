@@ -19,7 +19,7 @@ import scipy.linalg
 
 from .distortion import DistortionModel, PolynomialModel, inv2x2, matmul2
 from .errors import EstimationError, InputError
-from .lm import LMResult, levenberg_marquardt
+from .lm import LMResult, add_dense_rows, levenberg_marquardt
 from .pinhole import apply_homography
 
 __all__ = ["fit_closed_form", "fit_pairs", "fit_homography_constrained", "JointFit", "centre_barrier",
@@ -337,11 +337,7 @@ class _ReducedNormal:
             X = np.linalg.solve(B, np.column_stack([C.T, gh]))
             A -= C @ X[:, :-1]
             g -= C @ X[:, -1]
-        if self.extra is not None:
-            E = self.extra
-            we = np.ones(len(E)) if w is None else w[M:]
-            A += (E.T * we) @ E
-            g += (E.T * we) @ r[M:]
+        add_dense_rows(A, g, self.extra, r[M:], None if w is None else w[M:])
         return A, g
 
 

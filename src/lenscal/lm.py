@@ -36,7 +36,7 @@ import scipy.sparse.linalg as spla
 
 from .errors import InputError
 
-__all__ = ["LMResult", "levenberg_marquardt", "LOSSES", "solve_normal", "BlockJacobian"]
+__all__ = ["LMResult", "levenberg_marquardt", "LOSSES", "solve_normal", "BlockJacobian", "add_dense_rows"]
 
 LOSSES = ("linear", "huber", "cauchy")
 
@@ -60,6 +60,17 @@ class LMResult:
     residual: np.ndarray
     normal_matrix: np.ndarray | sp.spmatrix | None
     gradient_norm: float
+
+
+def add_dense_rows(A, g, E, r, w=None):
+    """Add the rows ``E`` (k, n) with residuals ``r`` (k,) and weights ``w`` (k,) or None to the
+    normal equations ``(A, g)`` in place (``E`` None: nothing), as structured Jacobians do for
+    their few extra rows (priors, barriers)."""
+    if E is None:
+        return
+    Ew = E.T if w is None else E.T * w
+    A += Ew @ E
+    g += Ew @ r
 
 
 @dataclass(frozen=True)
@@ -103,12 +114,7 @@ class BlockJacobian:
             A[cs, :ng] = C.T
             A[cs, cs] = Lw[sl].T @ self.L[sl]
             g[cs] = Lw[sl].T @ rm[sl]
-        if self.extra is not None:
-            E = self.extra
-            re = r[M:]
-            we = np.ones(len(E)) if w is None else w[M:]
-            A += (E.T * we) @ E
-            g += (E.T * we) @ re
+        add_dense_rows(A, g, self.extra, r[M:], None if w is None else w[M:])
         return A, g
 
     def toarray(self) -> np.ndarray:

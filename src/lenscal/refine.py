@@ -21,7 +21,7 @@ import numpy as np
 from .distortion import DistortionModel, PolynomialModel, matmul2
 from .fit import (_ExactTransfer, _schur_theta, _valley_parameterisation, centre_terms,
                   theta_uncertainty)
-from .lm import BlockJacobian, levenberg_marquardt
+from .lm import BlockJacobian, add_dense_rows, levenberg_marquardt
 from .pinhole import project_views, rodrigues, rotation_left_jacobian
 
 __all__ = ["refine_full", "FullRefinement"]
@@ -214,11 +214,7 @@ class _PaddedJacobian:
         blocks[np.arange(V), :, np.arange(V), :] = B[:, ng:, ng:]
         A[ng:, ng:] = blocks.reshape(6 * V, 6 * V)
         g = np.concatenate([b[:, :ng].sum(0), b[:, ng:].ravel()])
-        if self.extra is not None:
-            E = self.extra
-            we = np.ones(len(E)) if w is None else w[M:]
-            A += (E.T * we) @ E
-            g += (E.T * we) @ r[M:]
+        add_dense_rows(A, g, self.extra, r[M:], None if w is None else w[M:])
         return A, g
 
     def toarray(self) -> np.ndarray:
