@@ -41,3 +41,25 @@ def test_opencv_closed_form_is_exact_on_its_own_pairs():
     distorted = truth.forward(ideal)
     fit = fit_closed_form(distorted, ideal, truth.with_coeffs(np.zeros(5)))
     np.testing.assert_allclose(fit.coeffs, truth.coeffs, rtol=1e-8, atol=1e-12)
+
+
+def test_ill_conditioned_closed_form_falls_back_to_svd():
+    """Points on a thin annulus make k1 and k2 nearly collinear (cond 1.5e8): the solve must still
+    be the least-squares minimiser (the SVD fallback); Cholesky with one refinement step would
+    leave the residual 4e-7 relative above it here."""
+    rng = np.random.default_rng(4)
+    a = rng.uniform(0, 2 * np.pi, 300)
+    rad = 200.0 + rng.uniform(0, 1e-5, 300)
+    src = np.column_stack([320 + rad * np.cos(a), 240 + rad * np.sin(a)])
+    template = PolynomialModel(np.zeros(2), centre=(320.0, 240.0), scale=(400.0, 400.0), radial=2,
+                               tangential=False, prism=False)
+    dst = src + rng.normal(scale=0.3, size=src.shape)
+    x = (src - template.centre) / template.scale
+    _, _, B = template.delta(x)
+    A = -B.reshape(-1, 2)
+    b = ((dst - template.centre) / template.scale - x).ravel()
+    k_ref = np.linalg.lstsq(A, b, rcond=None)[0]
+    k = fit_closed_form(src, dst, template).coeffs
+    cost = lambda k: float(np.sum((A @ k - b) ** 2))
+    assert np.linalg.cond(A) > 1e8
+    assert cost(k) <= cost(k_ref) * (1 + 1e-9)

@@ -177,3 +177,20 @@ def test_centre_held_at_the_border_is_a_warning():
     assert centre_border_warning((1.0, 1.0), SIZE) is None and centre_border_warning((638.0, 478.0), SIZE) is None
     for c in ((0.0, 240.0), (639.0, 100.0), (300.0, 0.2), (300.0, 478.5)):
         assert "image border" in centre_border_warning(c, SIZE)
+
+
+def test_a_view_fitting_far_worse_is_a_warning(sim_hard):
+    """A view whose corners are off (here: one view's lower half shifted by 3 px) is named in a
+    warning; the clean data raise none."""
+    c = hmldc(sim_hard.train)
+    assert not any("far worse" in w for w in c.diagnostics.get("warnings", []))
+    views = []
+    for j, v in enumerate(sim_hard.train.views):
+        q = v.corners.copy()
+        if j == 4:
+            q[len(q) // 2:] += 3.0
+        views.append(View(v.name, q))
+    bad = hmldc(Observations(sim_hard.train.image_size, sim_hard.train.board, views))
+    w = [w for w in bad.diagnostics.get("warnings", []) if "far worse" in w]
+    assert len(w) == 1 and sim_hard.train.names[4] in w[0]
+    assert all(n not in w[0] for k, n in enumerate(sim_hard.train.names) if k != 4)

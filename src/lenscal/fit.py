@@ -62,16 +62,23 @@ def fit_closed_form(q_d, q_p, model: DistortionModel) -> DistortionModel:
 def _least_squares(A_parts, b_parts):
     """``argmin |A k - b|`` for ``A``, ``b`` given as row blocks (lists of (n_i, P) and (n_i,)):
     normal equations on equilibrated columns plus one step of iterative refinement (as accurate
-    as a QR solve while cond(A) is far below 1e8; the closed forms here are ~1e2-1e4)."""
+    as a QR solve while cond(A) is far below 1e8; the closed forms here are ~1e2-1e4, at most
+    1.5e2 on hmldc's designs). Ill-conditioned or rank-deficient designs (a Cholesky pivot ratio
+    below 1e-5, i.e. cond(A) above ~1e5, or no factor at all) go to an SVD least-squares solve
+    on the same equilibrated columns (minimum-norm where rank-deficient)."""
     P = A_parts[0].shape[1]
     N = sum(A.T @ A for A in A_parts)
     d = np.sqrt(np.maximum(np.diag(N), 1e-300))
     Ns = N / np.outer(d, d)
     try:
         c = scipy.linalg.cho_factor(Ns, check_finite=False)
-    except np.linalg.LinAlgError:  # rank-deficient (degenerate points): minimum-norm solution
-        A, b = np.vstack(A_parts), np.concatenate(b_parts)
-        return np.linalg.lstsq(A, b, rcond=None)[0]
+        piv = np.abs(np.diag(c[0]))
+        ok = piv.min() > 1e-5 * piv.max()
+    except np.linalg.LinAlgError:
+        ok = False
+    if not ok:
+        A, b = np.vstack(A_parts) / d, np.concatenate(b_parts)
+        return np.linalg.lstsq(A, b, rcond=None)[0] / d
     k = np.zeros(P)
     for _ in range(2):  # the solve, then one refinement on the residual
         g = sum(A.T @ (b - A @ k) for A, b in zip(A_parts, b_parts))
@@ -257,8 +264,10 @@ class _FirstOrderTransfer:
     Its exact theta-derivative is ``-W (dU/dtheta + (dJ_U/dtheta) r)``, and the bracket is
     ``dU/dtheta`` evaluated at ``q_obs + r`` up to a term in r^2 times the third derivative of U:
     one evaluation. Measured on the hard lens with ~1 px residuals: within 2e-4 of each column's
-    largest entry (tests/test_refine.py): an approximate Jacobian, which changes the LM's steps
-    slightly but not the point it converges to.
+    largest entry for radial order 2 (tests/test_refine.py), 1-2e-3 for orders 3-4. An
+    approximate Jacobian also moves the point the LM converges to (where the approximate gradient
+    vanishes): off the objective's own minimum by 1.3e-4 px of field RMS for radial 2 and 2.9e-3 px
+    for radial 4 + prism (hard lens, sigma 1), against field errors of 0.1-0.6 px there.
     """
 
     def __init__(self, m, q_obs, q0=None):

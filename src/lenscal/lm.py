@@ -6,7 +6,8 @@ a dense (M, P) array or a scipy.sparse matrix. The step solves
 (Moré's scaled damping) and ``W`` the robust-loss weights (iteratively reweighted, per residual
 or per group of ``loss_group`` residuals, e.g. 2 for the two coordinates of an image point).
 Damping follows Nielsen's gain-ratio rule. Stops on: gradient (``gtol``), relative cost decrease
-(``ftol``), relative step (``xtol``), or ``max_iter``; the result says which.
+(``ftol``: the actual and the model's predicted decrease both below it, as in MINPACK), relative
+step (``xtol``), or ``max_iter``; the result says which.
 
 Matrix-free Jacobians. ``J`` may also be an object that solves the damped normal equations
 itself, without the LM ever assembling ``J^T W J`` (e.g. conjugate gradients on ``J``): it has
@@ -351,7 +352,9 @@ def levenberg_marquardt(residual, x0, *, loss="linear", f_scale=1.0, loss_group=
             trace.append((nit, cost, cost_new, lam, gain))
         if np.isfinite(cost_new) and cost_new < cost and gain > 0:
             small_step = np.linalg.norm(dx) <= xtol * (np.linalg.norm(x) + xtol)
-            small_decrease = (cost - cost_new) <= ftol * cost
+            # MINPACK's test: the actual and the predicted relative decrease both below ftol (a step
+            # that gained little while the model promised more is no sign of convergence)
+            small_decrease = (cost - cost_new) <= ftol * cost and predicted <= ftol * cost
             x, J_old, g_old = x_new, J, g
             r, J = residual(x, True)
             nfev += 1

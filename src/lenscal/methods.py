@@ -107,7 +107,8 @@ def _finish(obs, model, method, options, diagnostics, t0, *, homographies=None, 
 def _record_refinement(diagnostics, rf, obs, fix_centre):
     """Store the full refinement's diagnostics; when the distortion was fitted there (hmldc's
     default path, ``distortion_fit["stage"] == "refine"``) also as ``distortion_fit``, with the
-    distortion's marginal uncertainty; warnings for a centre held at the border or no convergence."""
+    distortion's marginal uncertainty; warnings for a centre held at the border, no convergence,
+    or views that fit far worse than the rest."""
     d = rf.diagnostics
     diagnostics["refine"] = d
     warnings = [] if fix_centre else [centre_border_warning(rf.model.centre, obs.image_size)]
@@ -118,6 +119,14 @@ def _record_refinement(diagnostics, rf, obs, fix_centre):
                    uncertainty=_marginal(d["uncertainty"], rf.model.theta_names))
         if not d["success"]:
             warnings.append(f"distortion fit did not converge: {d['message']}")
+    # a view fitting far worse than the rest (RMS over 4x the median view's and over 0.5 px; the
+    # real data sets here stay below 2.7x): a degenerate or misdetected view
+    typical = float(np.median(d["view_rms_px"]))
+    bad = [f"{name} ({rms:.2f} px)" for name, rms in zip(obs.names, d["view_rms_px"])
+           if rms > max(4 * typical, 0.5)]
+    if bad:
+        warnings.append(f"views fitting far worse than the rest (median view {typical:.2f} px): "
+                        f"{', '.join(bad)}; check their corners or drop them")
     diagnostics.setdefault("warnings", []).extend(w for w in warnings if w)
     if not diagnostics["warnings"]:
         del diagnostics["warnings"]
