@@ -47,6 +47,14 @@ def matmul2(A, B):
     return np.matmul(A, B)
 
 
+def _stack2x2(entries):
+    """(N, 2, 2) matrices from their four entries ``(a, b, c, d)`` of ``[[a, b], [c, d]]``, each (N,)."""
+    a, b, c, d = entries
+    M = np.empty((len(a), 2, 2))
+    M[:, 0, 0], M[:, 0, 1], M[:, 1, 0], M[:, 1, 1] = a, b, c, d
+    return M
+
+
 def check_points(q, name="q") -> np.ndarray:
     """``q`` as a float64 (N, 2) array; InputError naming ``name`` otherwise. NaN rows are allowed."""
     try:
@@ -441,35 +449,41 @@ class PolynomialModel(DistortionModel):
         J[:, 0, 0], J[:, 0, 1], J[:, 1, 0], J[:, 1, 1] = Jc
         return D, J, (np.ascontiguousarray(B.transpose(2, 0, 1)) if level >= 2 else None)
 
+    def _forward_xy(self, qx, qy, level, values=True):
+        """The closed form at pixels given as two arrays ``qx``, ``qy`` of one shape ``s``,
+        component-major: ``(ux, uy)`` (None with ``values=False``), ``d out/dq`` as the four
+        entries ``(a, b, c, d)`` of ``[[a, b], [c, d]]`` (level >= 1, else None) and ``d out/dtheta``
+        (2, P + 2) + ``s`` (level 2, else None). ``out = q - S delta``, ``d out/dq = I - S
+        (d delta/dx) / S``, ``d out/dcoeffs = -S B``, ``d out/dc = S (d delta/dx) / S``."""
+        S, c = self.scale, self.centre
+        D, Jc, B = self._delta_xy((qx - c[0]) / S[0], (qy - c[1]) / S[1], level, values)
+        out = None if D is None else (qx - S[0] * D[0], qy - S[1] * D[1])
+        if level < 1:
+            return out, None, None
+        J00, J01, J10, J11 = Jc
+        rho = S[0] / S[1]
+        dq = (1 - J00, -J01 * rho, -J10 / rho, 1 - J11)
+        if level < 2:
+            return out, dq, None
+        P = B.shape[1]
+        dt = np.empty((2, P + 2) + np.shape(qx))
+        np.multiply(B[0], -S[0], out=dt[0, :P])
+        np.multiply(B[1], -S[1], out=dt[1, :P])
+        dt[0, P], dt[0, P + 1], dt[1, P], dt[1, P + 1] = J00, J01 * rho, J10 / rho, J11
+        return out, dq, dt
+
     def forward(self, q, jacobians=False):
-        """As :meth:`DistortionModel.forward`, assembled from the components directly:
-        ``out = q - S delta``, ``d out/dq = S (I - d delta/dx) / S``, ``d out/dcoeffs = -S B``,
-        ``d out/dc = S (d delta/dx) / S``."""
+        """As :meth:`DistortionModel.forward`, assembled from :meth:`_forward_xy`."""
         q = check_points(q)
-        S = self.scale
-        (Du, Dv), Jc, B = self._delta_parts((q - self.centre) / S, 2 if jacobians else 0)
-        out = np.column_stack([q[:, 0] - S[0] * Du, q[:, 1] - S[1] * Dv])
+        (ux, uy), dq, dt = self._forward_xy(q[:, 0], q[:, 1], 2 if jacobians else 0)
+        out = np.column_stack([ux, uy])
         if not jacobians:
             return out
-        J00, J01, J10, J11 = Jc
-        n, P = len(q), B.shape[1]
-        rho = S[0] / S[1]
-        dt = np.empty((2, P + 2, n))  # component-major, transposed once at the end
-        dt[0, :P] = B[0] * -S[0]
-        dt[1, :P] = B[1] * -S[1]
-        dt[0, P], dt[0, P + 1], dt[1, P], dt[1, P + 1] = J00, J01 * rho, J10 / rho, J11
-        d_dtheta = dt.transpose(2, 0, 1).copy()
-        d_dq = np.empty((n, 2, 2))
-        d_dq[:, 0, 0], d_dq[:, 0, 1], d_dq[:, 1, 0], d_dq[:, 1, 1] = 1 - J00, -J01 * rho, -J10 / rho, 1 - J11
-        return out, d_dq, d_dtheta
+        return out, _stack2x2(dq), dt.transpose(2, 0, 1).copy()
 
     def _forward_dq(self, q):
-        S = self.scale
-        (Du, Dv), (J00, J01, J10, J11), _ = self._delta_parts((q - self.centre) / S, 1)
-        rho = S[0] / S[1]
-        d_dq = np.empty((len(q), 2, 2))
-        d_dq[:, 0, 0], d_dq[:, 0, 1], d_dq[:, 1, 0], d_dq[:, 1, 1] = 1 - J00, -J01 * rho, -J10 / rho, 1 - J11
-        return np.column_stack([q[:, 0] - S[0] * Du, q[:, 1] - S[1] * Dv]), d_dq
+        (ux, uy), dq, _ = self._forward_xy(q[:, 0], q[:, 1], 1)
+        return np.column_stack([ux, uy]), _stack2x2(dq)
 
     def rescaled(self, new_scale: float) -> "PolynomialModel":
         """The same pixel map with coefficients expressed on another (isotropic) normalisation scale.

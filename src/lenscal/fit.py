@@ -49,7 +49,7 @@ def fit_closed_form(q_d, q_p, model: DistortionModel) -> DistortionModel:
     x = (src - model.centre) / model.scale
     y = (dst - model.centre) / model.scale
     if isinstance(model, PolynomialModel):  # dst = c + S (x - B k): the basis, component-major
-        _, _, B = model._delta_parts(x, 2)
+        _, _, B = model._delta_xy(x[:, 0], x[:, 1], 2, values=False)
         A = [-B[0].T, -B[1].T]
         rhs = [y[:, 0] - x[:, 0], y[:, 1] - x[:, 1]]
     else:  # model: dst = c + S (g0 + B k) for the linear part

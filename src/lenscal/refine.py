@@ -56,6 +56,7 @@ class _PaddedProblem:
         ok = np.stack(masks)
         self.full = bool(ok.all())
         self.mask = ok.astype(float)
+        self.n_res = 2 * int(ok.sum())  # residuals handed to the LM
         q = np.where(ok[..., None], np.stack([np.asarray(v, float) for v in q_views]), np.asarray(fill, float))
         self.qx, self.qy = np.ascontiguousarray(q[..., 0]), np.ascontiguousarray(q[..., 1])
         self.p = np.ascontiguousarray(np.asarray(p_board, float).T)  # (3, n)
@@ -66,13 +67,9 @@ class _PaddedProblem:
     def transfer(self, m):
         """``W`` (w00, w01, w10, w11), zero where a corner is missing, and ``U(q_obs)`` for model
         ``m``; None where not finite."""
-        S, c = m.scale, m.centre
-        (Du, Dv), (J00, J01, J10, J11), _ = m._delta_xy((self.qx - c[0]) / S[0], (self.qy - c[1]) / S[1], 1)
-        rho = S[0] / S[1]
-        a, b, cc, d = 1 - J00, -J01 * rho, -J10 / rho, 1 - J11
+        (ux, uy), (a, b, cc, d), _ = m._forward_xy(self.qx, self.qy, 1)
         idet = self.mask / (a * d - b * cc)
         W = (d * idet, -b * idet, -cc * idet, a * idet)
-        ux, uy = self.qx - S[0] * Du, self.qy - S[1] * Dv
         if not (np.all(np.isfinite(idet)) and np.all(np.isfinite(ux)) and np.all(np.isfinite(uy))):
             return None
         return W, ux, uy
@@ -121,21 +118,15 @@ class _PaddedProblem:
                 np.multiply(Rp[:, i], u, out=cross[:, k])  # (R p) x (a, b, cz)
                 np.subtract(cross[:, k], np.multiply(Rp[:, j], v, out=tmp), out=cross[:, k])
             np.matmul(Jl_T, cross, out=L[:, 0:3, c])
-        # dr/dtheta = -W dU/dtheta at q_obs + r: coefficients -S_a B[a], centre S_a/S_b dDelta_a/dx_b;
-        # written straight into G when every theta is free, then the internal parameters' Jacobian
-        S, cen = m.scale, m.centre
-        _, (J00, J01, J10, J11), B = m._delta_xy((self.qx + r[:, 0] - cen[0]) / S[0],
-                                                 (self.qy + r[:, 1] - cen[1]) / S[1], 2, values=False)
-        rho = S[0] / S[1]
-        P = B.shape[1]
+        # dr/dtheta = -W dU/dtheta at q_obs + r, written straight into G when every theta is free,
+        # then the internal parameters' Jacobian
+        _, _, dU = m._forward_xy(self.qx + r[:, 0], self.qy + r[:, 1], 2, values=False)
         Gi = G[:, 4:]
         Gt = Gi if nf == nth else np.empty((V, nth, 2, n))
         for c, (wa, wb) in enumerate(((w00, w01), (w10, w11))):
-            sa, sb = wa * S[0], wb * S[1]
-            for i in range(P):
-                np.add(np.multiply(sa, B[0, i], out=tmp), sb * B[1, i], out=Gt[:, i, c])
-            Gt[:, P, c] = -(wa * J00 + wb * (J10 / rho))
-            Gt[:, P + 1, c] = -(wa * (J01 * rho) + wb * J11)
+            na, nb = -wa, -wb
+            for i in range(nth):
+                np.add(np.multiply(na, dU[0, i], out=tmp), nb * dU[1, i], out=Gt[:, i, c])
         _apply_parameter_jacobian(Gt, theta_jac, Gi)
         return _PaddedJacobian(H, 4 + nf, r, self, extra)
 
@@ -185,15 +176,14 @@ class _PaddedJacobian:
 
     @property
     def shape(self):
-        M = int(self.problem.mask.sum()) * 2
-        return (M + (0 if self.extra is None else len(self.extra)), self.ng + 6 * self.problem.V)
+        return (self.problem.n_res + (0 if self.extra is None else len(self.extra)), self.ng + 6 * self.problem.V)
 
     def normal(self, r, w=None):
         """``(J^T W J, J^T W r)``; ``r`` is the compact residual of the state this Jacobian was
         taken at (its padded copy is used), ``w`` per-residual weights (compact) or None."""
         V, ng, n = self.problem.V, self.ng, self.problem.n
         H = self.H.reshape(V, ng + 6, 2 * n)
-        M = self.shape[0] - (0 if self.extra is None else len(self.extra))
+        M = self.problem.n_res
         Hw = H
         if w is not None:
             if self.problem.full:
