@@ -33,7 +33,7 @@ import scipy.sparse as sp
 from lenscal import correction, methods
 from lenscal.correction import correct_points, correction_problem
 from lenscal.evaluate import field_error
-from lenscal.lm import solve_normal
+from lenscal.estimation.lm import solve_normal
 from lenscal.synthetic import simulate
 
 

@@ -16,7 +16,7 @@ import time
 import cv2
 import numpy as np
 
-from lenscal.distortion import OpenCVModel
+from lenscal.models import OpenCVModel
 from lenscal.evaluate import field_error
 from lenscal.methods import calibrate
 from lenscal.synthetic import simulate

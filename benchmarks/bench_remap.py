@@ -25,7 +25,7 @@ import cv2
 import numpy as np
 
 from lenscal.calibration import Calibration
-from lenscal.distortion import OpenCVModel
+from lenscal.models import OpenCVModel
 from lenscal.export import convert_to_opencv
 from lenscal.methods import hmldc
 from lenscal.remap import undistort_image, undistort_maps

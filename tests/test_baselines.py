@@ -177,7 +177,7 @@ def test_jacobian_derivatives_match_finite_differences():
             tp, tm = th.copy(), th.copy()
             tp[a] += h
             tm[a] -= h
-            fd = (m.with_theta(tp)._forward_dq(q)[1] - m.with_theta(tm)._forward_dq(q)[1]) / (2 * h)
+            fd = (m.with_theta(tp).forward_dq(q)[1] - m.with_theta(tm).forward_dq(q)[1]) / (2 * h)
             assert np.allclose(fd, dJ[..., a], rtol=0, atol=1e-7 * max(1.0, np.abs(fd).max()))
 
 
@@ -185,7 +185,7 @@ def test_jacobian_derivatives_match_finite_differences():
 def test_nmldc_straightness_jacobian_is_exact(monkeypatch, normalise):
     """The LM's Jacobian (line fits eliminated; the observed-image factor differentiated in
     closed form) against central differences of its own residuals."""
-    import lenscal.lm as L
+    import lenscal.estimation.lm as L
     sim = simulate("hard", 0.3, rng=1, n_train=4, n_test=1)
     seen = {}
     real = L.levenberg_marquardt

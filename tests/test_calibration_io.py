@@ -8,7 +8,7 @@ import pytest
 
 from lenscal import Board, Calibration, InputError, load_model, save_model
 from lenscal.calibration import FORMAT_MODEL
-from lenscal.distortion import OpenCVModel, PolynomialModel
+from lenscal.models import OpenCVModel, PolynomialModel
 
 
 def poly_calibration():

@@ -9,7 +9,7 @@ from lenscal import Board, Calibration, EstimationError, InputError, Observation
 from lenscal.evaluate import (as_truth, cross_ratio_error, cross_validate, evaluate, field_errors,
                               image_grid, nce, parameter_errors, split_views, straightness_error, test_error,
                               training_region)
-from lenscal.pinhole import project
+from lenscal.estimation.pinhole import project
 from lenscal.synthetic import save_simulation, simulate
 
 
@@ -141,7 +141,7 @@ def test_truth_as_path_dict_and_simulation(tmp_path, sim_soft_clean):
 
 # --------------------------------------------------------------------------- invariants
 def test_straightness_hand_computed():
-    pytest.importorskip("lenscal.invariants")
+    pytest.importorskip("lenscal.estimation.invariants")
     board = Board(rows=2, cols=3, spacing=10.0)
     q = np.array([[10, 10], [20, 11], [30, 10], [10, 20], [20, 20], [30, 20]], float)
     obs = Observations((100, 100), board, [View("a", q)])
@@ -154,7 +154,7 @@ def test_straightness_hand_computed():
 
 
 def test_cross_ratio_hand_computed():
-    pytest.importorskip("lenscal.invariants")
+    pytest.importorskip("lenscal.estimation.invariants")
     board = Board(rows=2, cols=4, spacing=10.0)
     q = np.array([[0, 0], [10, 0], [20, 0], [40, 0], [0, 10], [10, 10], [20, 10], [30, 10]], float) + 5
     obs = Observations((100, 100), board, [View("a", q)])
@@ -167,7 +167,7 @@ def test_cross_ratio_hand_computed():
 
 
 def test_invariant_metrics_on_simulation(sim_soft_clean):
-    pytest.importorskip("lenscal.invariants")
+    pytest.importorskip("lenscal.estimation.invariants")
     cal = perfect(sim_soft_clean)
     assert straightness_error(cal, sim_soft_clean.test)["rms_px"] < 1e-9
     assert cross_ratio_error(cal, sim_soft_clean.test)["rms"] < 1e-10
@@ -340,9 +340,9 @@ def _opencv_calib(sim):
 
 def _per_view_refine(model, q_obs, p3, K, rvec, tvec, max_iter=50):
     """Reference for the vectorised pose LM: one view's pose minimising
-    sum |D(K [R|t] p) - q_obs|^2 by lenscal.lm, projections by cv2.projectPoints."""
-    from lenscal.lm import levenberg_marquardt
-    from lenscal.pinhole import project_jacobians
+    sum |D(K [R|t] p) - q_obs|^2 by lenscal.estimation.lm, projections by cv2.projectPoints."""
+    from lenscal.estimation.lm import levenberg_marquardt
+    from lenscal.estimation.pinhole import project_jacobians
     q_obs = np.asarray(q_obs, float)
     state = {"q0": q_obs.copy()}
     n = len(q_obs)
@@ -364,10 +364,10 @@ def _per_view_refine(model, q_obs, p3, K, rvec, tvec, max_iter=50):
 @pytest.mark.parametrize("kind", ["polynomial", "opencv"])
 def test_vectorised_poses_match_per_view_solvers(sim_soft_noisy, kind):
     """The poses of all views at once (one LM with 6x6 blocks) are those of the per-view solvers:
-    PnP = lenscal.pinhole.solve_pnp (OpenCV's LM), refined = the per-view lenscal.lm refinement;
+    PnP = lenscal.estimation.pinhole.solve_pnp (OpenCV's LM), refined = the per-view lenscal.estimation.lm refinement;
     with some corners missing (NaN) too."""
     from lenscal.evaluate import _view_geometry
-    from lenscal.pinhole import solve_pnp
+    from lenscal.estimation.pinhole import solve_pnp
     cal = perfect(sim_soft_noisy) if kind == "polynomial" else _opencv_calib(sim_soft_noisy)
     corners = [v.corners.copy() for v in sim_soft_noisy.train.views]
     corners[1][::7] = np.nan  # a view with missing corners
@@ -395,7 +395,7 @@ def test_pose_problem_gradient_is_exact(sim_soft_noisy):
     """Analytic normal equations of the vectorised pose LM against central differences of its cost
     along the local increment (rotation applied in the camera frame)."""
     from lenscal.evaluate import _PoseProblem
-    from lenscal.pinhole import rodrigues
+    from lenscal.estimation.pinhole import rodrigues
     cal = perfect(sim_soft_noisy)
     obs = sim_soft_noisy.train
     p3 = obs.board.object_points()

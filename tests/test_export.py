@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from lenscal.calibration import Calibration
-from lenscal.distortion import OpenCVModel
+from lenscal.models import OpenCVModel
 from lenscal.errors import EstimationError, InputError
 from lenscal.export import (OpenCVConversion, _num, convert_to_opencv, export_json, export_opencv,
                             export_ros, write_export)

@@ -2,7 +2,7 @@
 import numpy as np
 import pytest
 
-from lenscal.distortion import OpenCVModel, PolynomialModel
+from lenscal.models import OpenCVModel, PolynomialModel
 from lenscal.fit import fit_closed_form
 
 

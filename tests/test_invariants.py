@@ -1,11 +1,11 @@
-"""lenscal.invariants: cross-ratio (eq. 5) and its Jacobian, Hesse line fits (eqs. 9-11),
+"""lenscal.estimation.invariants: cross-ratio (eq. 5) and its Jacobian, Hesse line fits (eqs. 9-11),
 straightness, cross-ratio residuals of a board."""
 import numpy as np
 import pytest
 
 from lenscal.board import Board, cross_ratio_1d
 from lenscal.errors import InputError
-from lenscal.invariants import (cross_ratio, cross_ratio_residuals, fit_lines_hesse, point_line_distances,
+from lenscal.estimation.invariants import (cross_ratio, cross_ratio_residuals, fit_lines_hesse, point_line_distances,
                                 straightness)
 
 

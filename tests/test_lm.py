@@ -5,7 +5,7 @@ import scipy.optimize
 import scipy.sparse as sp
 
 from lenscal import InputError
-from lenscal.lm import LMResult, levenberg_marquardt, solve_normal
+from lenscal.estimation.lm import LMResult, levenberg_marquardt, solve_normal
 
 
 def rosenbrock(x, jac):

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from lenscal import Calibration, calibrate
-from lenscal.distortion import OpenCVModel
+from lenscal.models import OpenCVModel
 from lenscal.errors import InputError, InsufficientDataError
 from lenscal.evaluate import field_error
 from lenscal.methods import hmldc

@@ -4,7 +4,7 @@ import cv2
 import numpy as np
 import pytest
 
-from lenscal.pinhole import project_jacobians, project_views, rodrigues
+from lenscal.estimation.pinhole import project_jacobians, project_views, rodrigues
 
 
 @pytest.fixture(scope="module")
@@ -72,7 +72,7 @@ def test_project_views_jacobian_by_finite_differences(views):
 def test_rotation_left_jacobian(views):
     """d(R p)/d rvec = -[R p]x J_l: against the Rodrigues derivative, including the small-angle
     series (|v| < 1e-3) and a half turn."""
-    from lenscal.pinhole import _skew, rotation_left_jacobian
+    from lenscal.estimation.pinhole import _skew, rotation_left_jacobian
     _, _, _, rv, _ = views
     rv = np.vstack([rv, [[2e-4, -1e-4, 3e-4]], [[0.9e-3, 0, 0]], [[1.1e-3, 0, 0]]])
     R, dR = rodrigues(rv, jacobian=True)
@@ -104,7 +104,7 @@ def _dlt_reference(p, q, ok):
 
 
 def test_batched_dlt_matches_a_per_view_reference():
-    from lenscal.pinhole import fit_homographies_dlt
+    from lenscal.estimation.pinhole import fit_homographies_dlt
     rng = np.random.default_rng(5)
     p = np.array([[c * 7.5, r * 7.5] for r in range(6) for c in range(8)])
     q = []

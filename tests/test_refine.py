@@ -4,9 +4,9 @@ default (first-order) refinement against the exact-transfer one."""
 import numpy as np
 import pytest
 
-from lenscal.distortion import PolynomialModel
+from lenscal.models import PolynomialModel
 from lenscal.fit import _FirstOrderTransfer
-from lenscal.pinhole import project
+from lenscal.estimation.pinhole import project
 from lenscal.refine import _PaddedProblem, refine_full
 from lenscal.synthetic import simulate
 

@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 
 from lenscal.calibration import Calibration
-from lenscal.distortion import OpenCVModel, PolynomialModel
+from lenscal.models import OpenCVModel, PolynomialModel
 from lenscal.errors import InputError
-from lenscal.pinhole import project
+from lenscal.estimation.pinhole import project
 from lenscal.remap import (UndistortMaps, load_maps, new_camera_matrix, save_maps, undistort_image,
                            undistort_maps)
 from lenscal.synthetic import simulate, truth_model

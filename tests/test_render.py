@@ -5,7 +5,7 @@ import pytest
 
 from lenscal.board import Board
 from lenscal.errors import InputError
-from lenscal.pinhole import homography_from_pose, project
+from lenscal.estimation.pinhole import homography_from_pose, project
 from lenscal.render import render_simulation, render_view
 from lenscal.synthetic import simulate
 

@@ -3,7 +3,7 @@ import numpy as np
 import pytest
 
 from lenscal.errors import InputError
-from lenscal.pinhole import project
+from lenscal.estimation.pinhole import project
 from lenscal.synthetic import LEVELS, load_truth, save_simulation, simulate, truth_model
 
 

@@ -6,7 +6,7 @@ top-left pixel; image size is (width, height).
 """
 from .board import Board
 from .calibration import Calibration, load_model, save_model
-from .distortion import MODELS, DistortionModel, OpenCVModel, PolynomialModel, make_model, model_from_dict
+from .models import MODELS, DistortionModel, OpenCVModel, PolynomialModel, make_model, model_from_dict
 from .errors import EstimationError, InputError, InsufficientDataError, LenscalError
 from .methods import METHODS, calibrate
 from .observations import Observations, View, load_observations, save_observations

@@ -2,11 +2,11 @@
 
 - :func:`fccm` — full camera calibration method: Zhang's calibration with the distortion estimated
   jointly with K and the poses (OpenCV's ``calibrateCamera``), k1 k2 p1 p2 by default as in the
-  paper; the result is an :class:`~lenscal.distortion.OpenCVModel`.
+  paper; the result is an :class:`~lenscal.models.base.OpenCVModel`.
 - :func:`nmldc` — non-metric lens-distortion calibration from straight lines (Ahmed & Farag 2005,
   the paper's ref. [24]): the distortion alone, from the rows and columns of the board having to
   be straight; then Zhang on the undistorted corners for K. The result is a
-  :class:`~lenscal.distortion.PolynomialModel` (radial 2, tangential).
+  :class:`~lenscal.models.base.PolynomialModel` (radial 2, tangential).
 
 Options are keyword-only and validated: an unknown option or a bad value raises InputError;
 too few views raises EstimationError.
@@ -21,10 +21,10 @@ import cv2
 import numpy as np
 
 from .calibration import Calibration
-from .distortion import OpenCVModel, PolynomialModel, make_model
+from .models import OpenCVModel, PolynomialModel, make_model
 from .errors import EstimationError, InputError
 from .observations import Observations
-from .pinhole import calibrate_from_homographies, project
+from .estimation.pinhole import calibrate_from_homographies, project
 
 __all__ = ["fccm", "nmldc", "BASELINES", "FCCM_VARIANTS", "line_distances"]
 
@@ -393,10 +393,10 @@ def nmldc(obs: Observations, *, radial=2, tangential=True, fix_centre=False, sca
        exact Jacobian of the line fit (the lines are eliminated, variable projection style, as in
        Devernay & Faugeras 2001, "Straight lines have to be straight"). With the default linear
        loss the LM carries a structured secant model of the Hessian (``secant=True`` of
-       :func:`lenscal.lm.levenberg_marquardt`, NL2SOL-style), which the flat centre/tangential
+       :func:`lenscal.estimation.lm.levenberg_marquardt`, NL2SOL-style), which the flat centre/tangential
        valley needs to converge in ~5-20 iterations instead of 10-45; robust losses use the
        plain Gauss-Newton model.
-    3. Zhang (:func:`lenscal.pinhole.calibrate_from_homographies`) on the undistorted corners for K; the
+    3. Zhang (:func:`lenscal.estimation.pinhole.calibrate_from_homographies`) on the undistorted corners for K; the
        coefficients are then re-expressed on the focal length, as ``hmldc`` does.
 
     **Scale degeneracy.** A plumb-line cost in pixels of the undistorted image is lowered by any
@@ -432,7 +432,7 @@ def nmldc(obs: Observations, *, radial=2, tangential=True, fix_centre=False, sca
     during the fit, "auto" = half-diagonal), ``normalise``, ``loss``, ``f_scale``, ``max_iter``.
     """
     from .fit import centre_barrier
-    from .lm import LOSSES, levenberg_marquardt
+    from .estimation.lm import LOSSES, levenberg_marquardt
     t0 = time.perf_counter()
     if isinstance(radial, bool) or not isinstance(radial, (int, np.integer)) or not 1 <= radial <= 4:
         raise InputError(f"option `radial` must be an integer 1..4 (k1 is needed), got {radial!r}")
@@ -499,7 +499,7 @@ def nmldc(obs: Observations, *, radial=2, tangential=True, fix_centre=False, sca
             out, Jq, dth = m.forward(q_used, jacobians=True)
             G = dth[:, :, free][iu]
         elif normalise == "observed":
-            out, Jq = m._forward_dq(q_used)
+            out, Jq = m.forward_dq(q_used)
         else:
             out = m.forward(q_used)
         fit = _line_fit(out[iu], wts, G)

@@ -10,11 +10,11 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from ._checks import check_image_size
 from ._io import dumps, read_json, write_atomic
 from .board import Board
-from .distortion import DistortionModel, model_from_dict
+from .models import DistortionModel, model_from_dict
 from .errors import InputError
-from .observations import _image_size
 
 __all__ = ["Calibration", "save_model", "load_model", "FORMAT_MODEL"]
 
@@ -87,7 +87,7 @@ class Calibration:
             if key not in d:
                 raise InputError(f"{source}: missing `{key}`")
         try:
-            w, h = _image_size(d["image_size"])
+            w, h = check_image_size(d["image_size"])
         except InputError as e:
             raise InputError(f"{source}: {e}") from None
         K = d.get("camera_matrix")

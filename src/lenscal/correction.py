@@ -10,12 +10,12 @@ with at least 2 present corners, its Hesse parameters ``(theta_l, d_l)``, ``a = 
 Residuals, unweighted as in the paper:
 
 - ``a_l u_i + b_l v_i + d_l`` for every corner ``i`` on its row line and on its column line
-  (eq. 9's sign, ``+d``; see :mod:`lenscal.invariants`), in pixels;
+  (eq. 9's sign, ``+d``; see :mod:`lenscal.estimation.invariants`), in pixels;
 - ``CR(q_k, q_k+1, q_k+2, q_k+3) - CR_template`` for every 4 consecutive present corners along
   rows and columns (:meth:`Board.quadruples`), dimensionless.
 
 The start is the detected corners and the eqs. 10–11 lines; the minimiser is the project's
-Levenberg–Marquardt (:func:`lenscal.lm.levenberg_marquardt`). A missing (NaN) corner is not an
+Levenberg–Marquardt (:func:`lenscal.estimation.lm.levenberg_marquardt`). A missing (NaN) corner is not an
 unknown: its lines use the corners present, its quadruples are skipped, it is NaN in the output.
 
 Parametrisation (an exact change of variables; the objective and its zeros are unchanged)
@@ -129,7 +129,7 @@ idle machine: ~5 ms ``dpbtrf`` + ~3 ms border (was ~7 ms with ``dtbtrs``) + ~1 m
 ~2 ms.
 
 Matrix-free LM (the default, ``matrix_free=True``). :func:`correct_points` hands the LM a
-matrix-free Jacobian (:class:`_EqJacobian`, the protocol of :mod:`lenscal.lm`): the LM never
+matrix-free Jacobian (:class:`_EqJacobian`, the protocol of :mod:`lenscal.estimation.lm`): the LM never
 forms ``J^T J`` (scipy's sparse product, conversions and the damping were ~4.4 ms of the ~10 ms
 of an LM iteration); CG runs on ``J`` itself, ``J^T (J p) + lambda D p`` (~0.05 ms against
 ~0.14 ms for the product with the assembled ``J^T J``), the preconditioner's 2x2 corner blocks
@@ -208,8 +208,8 @@ from scipy.linalg import blas, lapack
 
 from .board import Board
 from .errors import InputError
-from .invariants import check_corners, cross_ratio, fit_lines_hesse
-from .lm import levenberg_marquardt
+from .estimation.invariants import check_corners, cross_ratio, fit_lines_hesse
+from .estimation.lm import levenberg_marquardt
 
 __all__ = ["CorrectionResult", "correct_points", "correction_problem", "CorrectionProblem",
            "PARAMETRISATIONS", "LINEAR_SOLVERS"]
@@ -624,7 +624,7 @@ class _BlockPCGSolver:
 
 
 class _EqJacobian:
-    """Eq. 12's Jacobian (CSR) as a matrix-free Jacobian for :func:`lenscal.lm.levenberg_marquardt`
+    """Eq. 12's Jacobian (CSR) as a matrix-free Jacobian for :func:`lenscal.estimation.lm.levenberg_marquardt`
     (see its module docstring): ``gradient``, ``damped_solve`` by :meth:`_BlockPCGSolver.solve_jacobian`
     (CG on ``J``, never forming ``J^T J`` unless CG falls back to the direct solver), and
     ``normal_matrix``."""

@@ -31,10 +31,10 @@ import numpy as np
 
 from .board import Board
 from .calibration import Calibration, _jsonable
-from .distortion import DistortionModel, PolynomialModel, model_from_dict
+from .models import DistortionModel, PolynomialModel, model_from_dict
 from .errors import EstimationError, InputError
 from .observations import Observations
-from .pinhole import apply_homography, fit_homography, project, project_views, rodrigues, solve_pnp
+from .estimation.pinhole import apply_homography, fit_homography, project, project_views, rodrigues, solve_pnp
 
 __all__ = ["image_grid", "field_error", "field_errors", "training_region", "test_error", "nce",
            "straightness_error", "cross_ratio_error", "parameter_errors", "evaluate", "split_views",
@@ -300,7 +300,7 @@ class _PoseProblem:
     distorted re-projections and a per-view flag of points whose distortion could not be solved.
     For a model closed form in the undistort direction, ``D = U^-1`` is solved per point by
     Newton from ``q_start`` (the previous re-projection), to ``tol`` px at an orientation-
-    preserving root, as :func:`lenscal.distortion.invert`.
+    preserving root, as :func:`lenscal.models.base.invert`.
     """
 
     def __init__(self, model, K, p3, q_obs, mask, tol=1e-10, newton_iter=20):
@@ -362,7 +362,7 @@ class _PoseProblem:
             Ja, Jb = Ju, Jv
         else:
             if not self.iterative:
-                qd, Dq = self.model._forward_dq(qi)
+                qd, Dq = self.model.forward_dq(qi)
             else:
                 qd, Dq, fj = self._solve(qi, pick(q_start) if q_start is not None else None,
                                          pick(fj_start) if fj_start is not None else None, bad)
@@ -405,7 +405,7 @@ class _PoseProblem:
         points that do not converge go to the shared damped solver from the same start.
         ``fj`` (M, 6): U and dU/dq at ``qd`` when known (saves one evaluation); returned for the
         solution."""
-        from .distortion import inv2x2
+        from .estimation.linalg import inv2x2
         if qd is None:
             qd = qi.copy()
         else:
@@ -417,7 +417,7 @@ class _PoseProblem:
             if it == 0 and fj is not None and np.isfinite(fj).all():
                 f, Jf = fj[:, :2], fj[:, 2:].reshape(-1, 2, 2)
             else:
-                f, Jf = self.model._forward_dq(qd)
+                f, Jf = self.model.forward_dq(qd)
             eu, ev = qi[:, 0] - f[:, 0], qi[:, 1] - f[:, 1]
             conv = np.hypot(eu, ev) < self.tol
             if conv.all() or it == self.newton_iter:
@@ -437,7 +437,7 @@ class _PoseProblem:
             f, Jf = f.copy(), Jf.copy()
             f[nc], Jf[nc] = np.nan, np.nan
             if good.size:
-                f[good], Jf[good] = self.model._forward_dq(qd[good])
+                f[good], Jf[good] = self.model.forward_dq(qd[good])
             bad[nc[~res.converged]] = True
         return qd, inv2x2(Jf), np.concatenate([f, Jf.reshape(-1, 4)], 1)
 
@@ -447,7 +447,7 @@ def _refine_poses(model, K, p3, q_obs, mask, rvecs, tvecs, *, max_iter=50, ftol=
     """Poses of all views at once minimising each view's reprojection error
     ``sum |D(K [R|t] p) - q_obs|^2`` over its ``mask``-ed corners (``model`` None: the ideal error
     ``sum |K [R|t] p - q_obs|^2``, i.e. PnP refinement), by one vectorised Levenberg-Marquardt
-    with a 6x6 block per view (the same damping and acceptance rule as :mod:`lenscal.lm`), each view
+    with a 6x6 block per view (the same damping and acceptance rule as :mod:`lenscal.estimation.lm`), each view
     stopping on its own. Returns ``rvecs`` (V, 3), ``tvecs`` (V, 3), ``success`` (V,),
     ``failed`` (V,: the distortion could not be solved at some re-projected corner; the pose is
     the start) and the re-projections ``q`` (V, N, 2) at the final poses (NaN off-mask)."""
@@ -529,7 +529,7 @@ def _view_geometry(calib, obs, *, refine=True):
     and (``refine``) the pose refined on the distorted reprojection error.
 
     Computed for all views at once: one undistortion of every corner; PnP as
-    :func:`lenscal.pinhole.solve_pnp` (IPPE, then the ideal reprojection error minimised, here by
+    :func:`lenscal.estimation.pinhole.solve_pnp` (IPPE, then the ideal reprojection error minimised, here by
     the vectorised :func:`_refine_poses`; a view where IPPE fails goes through ``solve_pnp``
     itself); the refinement on the distorted error by :func:`_refine_poses` too (a view whose
     distortion cannot be solved at the re-projections of its PnP pose keeps that pose, unrefined,
@@ -593,8 +593,8 @@ def test_error(calib: Calibration, obs: Observations, *, refine_pose=True, _geom
 
     The pose of each view is estimated from the view itself with the calibrated model: the
     observed corners are undistorted (the model's converged inverse when needed), PnP with K gives
-    the pose that fits the ideal corners (:func:`lenscal.pinhole.solve_pnp`), and with
-    ``refine_pose`` (default) that pose is refined by LM (:mod:`lenscal.lm`) on the distorted
+    the pose that fits the ideal corners (:func:`lenscal.estimation.pinhole.solve_pnp`), and with
+    ``refine_pose`` (default) that pose is refined by LM (:mod:`lenscal.estimation.lm`) on the distorted
     reprojection error itself, so e_d is the best any pose can do with this K + distortion.
     ``pose`` in the result says which ("pnp+refined" or "pnp").
 
@@ -766,14 +766,14 @@ def _board_lines(board, q, min_points=3):
 def straightness_error(calib: Calibration, obs: Observations) -> dict:
     """Residual distortion as line straightness, no pinhole model needed: every row and column of
     every view (with >= 3 detected corners; 2 points are always collinear) is undistorted, fitted
-    with its total-least-squares line (:func:`lenscal.invariants.straightness`), and the signed
+    with its total-least-squares line (:func:`lenscal.estimation.invariants.straightness`), and the signed
     orthogonal distances of its points to that line are collected.
 
     Returns ``rms_px`` (RMS over all point-line memberships, ideal pixels), ``max_px``,
     ``n_residuals``, ``failed`` (corners whose undistortion did not converge), per view ``views``
     {name: rms_px}. Zero for a perfect model on noise-free views; with noise about sigma*sqrt(1-2/m).
     """
-    from .invariants import straightness
+    from .estimation.invariants import straightness
     check_compatible(calib, obs)
     allv, views, failed = [], {}, 0
     for v in obs.views:
@@ -797,12 +797,12 @@ def straightness_error(calib: Calibration, obs: Observations) -> dict:
 def cross_ratio_error(calib: Calibration, obs: Observations) -> dict:
     """Residual distortion as cross-ratio error, no pinhole model needed: for every 4 consecutive
     collinear corners along the rows and columns (:meth:`Board.quadruples`) of the undistorted
-    views, ``CR(image) - CR(board)`` (paper eqs. 5-6, :func:`lenscal.invariants.cross_ratio_residuals`).
+    views, ``CR(image) - CR(board)`` (paper eqs. 5-6, :func:`lenscal.estimation.invariants.cross_ratio_residuals`).
 
     Returns ``rms`` and ``max`` (dimensionless; a regular board's cross-ratio is 4/3),
     ``n_residuals`` and per view ``views`` {name: rms}.
     """
-    from .invariants import cross_ratio_residuals
+    from .estimation.invariants import cross_ratio_residuals
     check_compatible(calib, obs)
     allv, views = [], {}
     for v in obs.views:
@@ -875,7 +875,7 @@ def evaluate(calib: Calibration, obs: Observations, *, truth=None, train=None, r
 
     Always: ``e_d`` (:func:`test_error`, distorted px), ``nce`` (:func:`nce` mode "pnp"),
     ``straightness`` (px) and ``cross_ratio`` (dimensionless) — the last two are None when
-    :mod:`lenscal.invariants` is not available. With ``truth`` also ``nce_truth`` (mode "aligned"),
+    :mod:`lenscal.estimation.invariants` is not available. With ``truth`` also ``nce_truth`` (mode "aligned"),
     ``nce_paper`` (mode "paper"), ``field`` (:func:`field_errors`; training region from ``train``
     or else the calibration's poses) and ``parameters`` (:func:`parameter_errors`).
     Bad input (board / image size / truth mismatch) -> InputError.

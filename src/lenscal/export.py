@@ -29,7 +29,7 @@ import numpy as np
 
 from ._io import dumps, write_atomic
 from .calibration import Calibration
-from .distortion import OpenCVModel
+from .models import OpenCVModel
 from .errors import EstimationError, InputError
 from .fit import fit_closed_form, fit_pairs
 
@@ -45,7 +45,7 @@ _WARN_PX = 0.1  # a conversion worse than this gets a WARNING line in the export
 class OpenCVConversion:
     """The OpenCV model closest to a calibration's distortion, with the conversion error.
 
-    ``model``: an :class:`~lenscal.distortion.OpenCVModel` about ``(cx, cy)`` with scale
+    ``model``: an :class:`~lenscal.models.base.OpenCVModel` about ``(cx, cy)`` with scale
     ``(fx, fy)`` of ``camera_matrix``; ``rms_px``/``max_px``: ``|D_cv(U(q)) - q|`` over every pixel
     ``q`` of the captured image (distorted pixels); ``max_ideal_px``: ``max |U_cv(q) - U(q)|``
     (ideal pixels); ``exact``: no fit was needed; ``pixels``: pixels measured; ``unsolved``: pixels

@@ -15,12 +15,12 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-import scipy.linalg
 
-from .distortion import DistortionModel, PolynomialModel, inv2x2, matmul2
+from .estimation.linalg import inv2x2
+from .models import DistortionModel, PolynomialModel
 from .errors import EstimationError, InputError
-from .lm import LMResult, add_dense_rows, levenberg_marquardt
-from .pinhole import apply_homography
+from .estimation.lm import LMResult, add_dense_rows, levenberg_marquardt
+from .estimation.pinhole import apply_homography
 
 __all__ = ["fit_closed_form", "fit_pairs", "fit_homography_constrained", "JointFit", "centre_barrier",
            "theta_uncertainty"]
@@ -39,7 +39,8 @@ def fit_closed_form(q_d, q_p, model: DistortionModel) -> DistortionModel:
     """Eq. 15: coefficients of ``model`` (its centre and scale kept) from distorted/undistorted pairs.
 
     For a model closed form in the undistort direction this solves ``(q_d - q_p)/S = B(x_d) k``
-    (linear in ``k``); for a distort-direction model the roles of the two sets swap.
+    (linear in ``k``); for a distort-direction model the roles of the two sets swap
+    (:meth:`~lenscal.models.DistortionModel.closed_form_coeffs`).
     """
     q_d, q_p = _valid_pairs(q_d, q_p)
     src, dst = (q_d, q_p) if model.closed_form == "undistort" else (q_p, q_d)
@@ -48,42 +49,7 @@ def fit_closed_form(q_d, q_p, model: DistortionModel) -> DistortionModel:
         raise EstimationError(f"closed form needs at least {P} equations, got {2 * len(src)}")
     x = (src - model.centre) / model.scale
     y = (dst - model.centre) / model.scale
-    if isinstance(model, PolynomialModel):  # dst = c + S (x - B k): the basis, component-major
-        _, _, B = model._delta_xy(x[:, 0], x[:, 1], 2, values=False)
-        A = [-B[0].T, -B[1].T]
-        rhs = [y[:, 0] - x[:, 0], y[:, 1] - x[:, 1]]
-    else:  # model: dst = c + S (g0 + B k) for the linear part
-        g0, _, B = model.identity_like()._g(x)  # g at zero coefficients, basis dg/dk
-        A = [B[:, 0], B[:, 1]]
-        rhs = [y[:, 0] - g0[:, 0], y[:, 1] - g0[:, 1]]
-    return model.with_coeffs(_least_squares(A, rhs))
-
-
-def _least_squares(A_parts, b_parts):
-    """``argmin |A k - b|`` for ``A``, ``b`` given as row blocks (lists of (n_i, P) and (n_i,)):
-    normal equations on equilibrated columns plus one step of iterative refinement (as accurate
-    as a QR solve while cond(A) is far below 1e8; the closed forms here are ~1e2-1e4, at most
-    1.5e2 on hmldc's designs). Ill-conditioned or rank-deficient designs (a Cholesky pivot ratio
-    below 1e-5, i.e. cond(A) above ~1e5, or no factor at all) go to an SVD least-squares solve
-    on the same equilibrated columns (minimum-norm where rank-deficient)."""
-    P = A_parts[0].shape[1]
-    N = sum(A.T @ A for A in A_parts)
-    d = np.sqrt(np.maximum(np.diag(N), 1e-300))
-    Ns = N / np.outer(d, d)
-    try:
-        c = scipy.linalg.cho_factor(Ns, check_finite=False)
-        piv = np.abs(np.diag(c[0]))
-        ok = piv.min() > 1e-5 * piv.max()
-    except np.linalg.LinAlgError:
-        ok = False
-    if not ok:
-        A, b = np.vstack(A_parts) / d, np.concatenate(b_parts)
-        return np.linalg.lstsq(A, b, rcond=None)[0] / d
-    k = np.zeros(P)
-    for _ in range(2):  # the solve, then one refinement on the residual
-        g = sum(A.T @ (b - A @ k) for A, b in zip(A_parts, b_parts))
-        k = k + scipy.linalg.cho_solve(c, g / d, check_finite=False) / d
-    return k
+    return model.with_coeffs(model.closed_form_coeffs(x, y))
 
 
 def centre_barrier(theta_centre, image_size, weight=1e3):
@@ -271,7 +237,7 @@ class _FirstOrderTransfer:
     """
 
     def __init__(self, m, q_obs, q0=None):
-        u, Jq = m._forward_dq(q_obs)
+        u, Jq = m.forward_dq(q_obs)
         self.m, self.q_obs = m, q_obs
         self.u, self.W = u, inv2x2(Jq)
         self.r = None
@@ -288,7 +254,7 @@ class _FirstOrderTransfer:
 
     def dres_dtheta(self):
         _, _, Jt = self.m.forward(self.q_obs + self.r, jacobians=True)
-        return -matmul2(self.W, Jt)
+        return -np.matmul(self.W, Jt)
 
 
 class _ExactTransfer:
@@ -433,7 +399,7 @@ def fit_homography_constrained(q_views, p_board, model: DistortionModel, H0, *, 
             return None
         cost_v = np.bincount(view_of, np.sum(res2 ** 2, 1), V)
         for _ in range(inner_iter):
-            Jh = matmul2(tr.dres_dqp(), dq_dh).reshape(2 * N, 8)
+            Jh = np.matmul(tr.dres_dqp(), dq_dh).reshape(2 * N, 8)
             w = weights(res2)
             Jw = Jh if w is None else Jh * np.repeat(w, 2)[:, None]
             rr = res2.ravel()
@@ -493,7 +459,7 @@ def fit_homography_constrained(q_views, p_board, model: DistortionModel, H0, *, 
             state["q_d"] = tr.q_d
         Tx = theta_jac(x)
         Jt = tr.dres_dtheta().reshape(2 * N, P) @ Tx
-        Jh = matmul2(tr.dres_dqp(), dq_dh).reshape(2 * N, 8)
+        Jh = np.matmul(tr.dres_dqp(), dq_dh).reshape(2 * N, 8)
         extra = E @ Tx[-2:] if n_extra else None
         return r, _ReducedNormal(Jt, Jh, 2 * starts, extra)
 
@@ -515,7 +481,7 @@ def fit_homography_constrained(q_views, p_board, model: DistortionModel, H0, *, 
 
 
 def _rho_prime(z, loss):
-    from .lm import _rho
+    from .estimation.lm import _rho
     return _rho(z, loss)[1]
 
 

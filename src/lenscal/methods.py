@@ -16,11 +16,11 @@ import time
 import numpy as np
 
 from .calibration import Calibration
-from .distortion import DistortionModel, PolynomialModel, make_model
+from .models import DistortionModel, PolynomialModel, make_model
 from .errors import EstimationError, InputError, InsufficientDataError
 from .fit import fit_closed_form, fit_homography_constrained, fit_pairs, theta_uncertainty
 from .observations import Observations
-from .pinhole import apply_homography, calibrate_from_homographies, fit_homographies_dlt
+from .estimation.pinhole import apply_homography, calibrate_from_homographies, fit_homographies_dlt
 
 __all__ = ["METHODS", "calibrate", "hmldc", "mldc", "initial_model"]
 

@@ -12,6 +12,7 @@ import numpy as np
 
 from ._io import dumps, read_json, write_atomic
 from .board import Board
+from ._checks import check_image_size
 from .errors import InputError
 
 __all__ = ["View", "Observations", "load_observations", "save_observations", "FORMAT_OBSERVATIONS"]
@@ -103,7 +104,7 @@ def _build(image_size, board, views):
 
 def validate(obs: Observations) -> None:
     """Check shapes, finiteness, unique names and non-empty views; raise InputError naming the problem."""
-    w, h = _image_size(obs.image_size)
+    w, h = check_image_size(obs.image_size)
     object.__setattr__(obs, "image_size", (w, h))
     if not isinstance(obs.board, Board):
         raise InputError("`board` must be a lenscal.Board")
@@ -128,20 +129,6 @@ def validate(obs: Observations) -> None:
             raise InputError(f"corner {i} of view {v.name!r} is not a finite (u, v) pair")
         if v.count == 0:
             raise InputError(f"view {v.name!r} has no detected corners (all null); drop it or skip empty views")
-
-
-def _image_size(s):
-    try:
-        w, h = s
-    except (TypeError, ValueError):
-        raise InputError(f"`image_size` must be [width, height], got {s!r}") from None
-    for name, val in (("width", w), ("height", h)):
-        if isinstance(val, bool) or not isinstance(val, (int, np.integer)) and not (
-                isinstance(val, float) and val.is_integer()):
-            raise InputError(f"`image_size` {name} must be a positive integer, got {val!r}")
-        if int(val) <= 0:
-            raise InputError(f"`image_size` {name} must be a positive integer, got {val!r}")
-    return int(w), int(h)
 
 
 def _parse_corners(raw, name, n):
@@ -175,7 +162,7 @@ def _parse(d, *, skip_empty=False, source="observations"):
     for key in ("image_size", "board", "views"):
         if key not in d:
             raise InputError(f"{source}: missing `{key}`")
-    size = _image_size(d["image_size"])
+    size = check_image_size(d["image_size"])
     board = Board.from_dict(d["board"])
     if not isinstance(d["views"], list):
         raise InputError(f"{source}: `views` must be a list")

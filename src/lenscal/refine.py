@@ -10,7 +10,7 @@ as the homography fit.
 Two evaluations of that residual: the first-order transfer (default, the polynomial model:
 :class:`_PaddedProblem`, all views in batched array operations, the normal equations in three
 batched products) and the exact one (``exact=True`` or a distort-direction model: Newton
-inverse per point, :class:`lenscal.lm.BlockJacobian`).
+inverse per point, :class:`lenscal.estimation.lm.BlockJacobian`).
 """
 from __future__ import annotations
 
@@ -18,11 +18,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .distortion import DistortionModel, PolynomialModel, matmul2
+from .models import DistortionModel, PolynomialModel
 from .fit import (_ExactTransfer, _schur_theta, _valley_parameterisation, centre_terms,
                   theta_uncertainty)
-from .lm import BlockJacobian, add_dense_rows, levenberg_marquardt
-from .pinhole import project_views, rodrigues, rotation_left_jacobian
+from .estimation.lm import BlockJacobian, add_dense_rows, levenberg_marquardt
+from .estimation.pinhole import project_views, rodrigues, rotation_left_jacobian
 
 __all__ = ["refine_full", "FullRefinement"]
 
@@ -47,7 +47,7 @@ class _PaddedProblem:
 
     Residual ``r = W (q_p - U(q_obs))``, ``W = (dU/dq at q_obs)^-1`` (see
     :class:`lenscal.fit._FirstOrderTransfer`), ``q_p = K pi(R_j p + t_j)``; derivatives:
-    ``dr/dq_p = W``; ``d(R p)/d rvec = -[R p]x J_l`` (:func:`lenscal.pinhole.rotation_left_jacobian`);
+    ``dr/dq_p = W``; ``d(R p)/d rvec = -[R p]x J_l`` (:func:`lenscal.estimation.pinhole.rotation_left_jacobian`);
     ``dr/dtheta = -W dU/dtheta`` at ``q_obs + r``.
     """
 
@@ -67,7 +67,7 @@ class _PaddedProblem:
     def transfer(self, m):
         """``W`` (w00, w01, w10, w11), zero where a corner is missing, and ``U(q_obs)`` for model
         ``m``; None where not finite."""
-        (ux, uy), (a, b, cc, d), _ = m._forward_xy(self.qx, self.qy, 1)
+        (ux, uy), (a, b, cc, d), _ = m.forward_xy(self.qx, self.qy, 1)
         idet = self.mask / (a * d - b * cc)
         W = (d * idet, -b * idet, -cc * idet, a * idet)
         if not (np.all(np.isfinite(idet)) and np.all(np.isfinite(ux)) and np.all(np.isfinite(uy))):
@@ -120,7 +120,7 @@ class _PaddedProblem:
             np.matmul(Jl_T, cross, out=L[:, 0:3, c])
         # dr/dtheta = -W dU/dtheta at q_obs + r, written straight into G when every theta is free,
         # then the internal parameters' Jacobian
-        _, _, dU = m._forward_xy(self.qx + r[:, 0], self.qy + r[:, 1], 2, values=False)
+        _, _, dU = m.forward_xy(self.qx + r[:, 0], self.qy + r[:, 1], 2, values=False)
         Gi = G[:, 4:]
         Gt = Gi if nf == nth else np.empty((V, nth, 2, n))
         for c, (wa, wb) in enumerate(((w00, w01), (w10, w11))):
@@ -320,7 +320,7 @@ def refine_full(q_views, p_board, model: DistortionModel, K, rvecs, tvecs, *, im
         if not jac:
             return r
         cache["q_d"] = tr.q_d  # warm start of the next inverse
-        KL = matmul2(tr.dres_dqp(), np.concatenate([dk, dpose], axis=2)).reshape(2 * N, 10)  # one stacked product
+        KL = np.matmul(tr.dres_dqp(), np.concatenate([dk, dpose], axis=2)).reshape(2 * N, 10)  # one stacked product
         G = np.concatenate([KL[:, :4], tr.dres_dtheta().reshape(2 * N, P) @ theta_jac(x[4:4 + nf])], axis=1)
         return r, BlockJacobian(G, KL[:, 4:], starts, E)
 

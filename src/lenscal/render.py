@@ -26,7 +26,7 @@ import numpy as np
 
 from .board import Board
 from .errors import InputError
-from .pinhole import project
+from .estimation.pinhole import project
 
 __all__ = ["render_view", "render_simulation"]
 

@@ -38,7 +38,7 @@ import numpy as np
 
 from ._io import write_atomic
 from .calibration import Calibration
-from .distortion import OpenCVModel, PolynomialModel
+from .models import OpenCVModel, PolynomialModel
 from .errors import EstimationError, InputError, LenscalError
 from .observations import Observations
 
@@ -244,7 +244,7 @@ def _metrics(calib, obs, truth, train):
 def _residuals(calib, obs, metrics):
     """Per view: (observed corners (N, 2), residual observed - reprojected (N, 2), NaN = none), and
     how the pose was obtained."""
-    from .pinhole import apply_homography, fit_homography, project
+    from .estimation.pinhole import apply_homography, fit_homography, project
     p3 = obs.board.object_points()
     ed = (metrics or {}).get("e_d") or {}
     poses = ed.get("views") or {}

@@ -16,10 +16,10 @@ import numpy as np
 
 from ._io import dumps, read_json, write_atomic
 from .board import Board
-from .distortion import DistortionModel, PolynomialModel, model_from_dict
+from .models import DistortionModel, PolynomialModel, model_from_dict
 from .errors import InputError
 from .observations import Observations, View, save_observations
-from .pinhole import project
+from .estimation.pinhole import project
 
 __all__ = ["LEVELS", "SimulatedCamera", "Simulation", "simulate", "save_simulation", "load_truth",
            "truth_model", "FORMAT_TRUTH"]

@@ -35,7 +35,7 @@ import scipy.linalg
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
-from .errors import InputError
+from ..errors import InputError
 
 __all__ = ["LMResult", "levenberg_marquardt", "LOSSES", "solve_normal", "BlockJacobian", "add_dense_rows"]
 

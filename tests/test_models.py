@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 from lenscal import InputError
-from lenscal.distortion import (MODELS, DistortionModel, InverseResult, OpenCVModel, PolynomialModel, invert,
-                                make_model, model_from_dict)
+from lenscal.models import (MODELS, DistortionModel, InverseResult, OpenCVModel, PolynomialModel, invert,
+                            make_model, model_from_dict)
 
 # ---------------------------------------------------------------------------- configurations
 # The paper's "hard" lens on scale 750 (simulation, section 5.2), 640x480 image, centre (305, 257).

@@ -12,7 +12,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from .errors import EstimationError
+from ..errors import EstimationError
 
 __all__ = ["project", "project_jacobians", "project_views", "rodrigues", "rotation_left_jacobian",
            "calibrate_pinhole", "PinholeResult", "solve_pnp", "homography_from_pose", "fit_homography", "apply_homography", "zhang_closed_form",
@@ -317,7 +317,7 @@ def pose_from_homography(K, H):
 
 
 def refine_pinhole(q_ideal_views, p_board, K0, rvecs0, tvecs0, *, max_iter=50, ftol=1e-12, xtol=1e-12):
-    """ML refinement of (fx, fy, cx, cy) and every pose on ideal pixels (zero skew), by lenscal.lm.
+    """ML refinement of (fx, fy, cx, cy) and every pose on ideal pixels (zero skew), by lenscal.estimation.lm.
 
     Returns ``(PinholeResult, LMResult)``.
     """

@@ -31,8 +31,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .board import Board
-from .errors import InputError
+from ..board import Board
+from ..errors import InputError
 
 __all__ = ["cross_ratio", "fit_lines_hesse", "straightness", "Straightness", "cross_ratio_residuals",
            "line_membership", "point_line_distances", "check_corners"]
@@ -41,7 +41,7 @@ __all__ = ["cross_ratio", "fit_lines_hesse", "straightness", "Straightness", "cr
 # --------------------------------------------------------------------------- inputs
 def check_corners(q, n=None, name="q") -> np.ndarray:
     """``q`` as a float64 (N, 2) array (NaN rows allowed, inf not); ``n`` = expected N if given."""
-    from .distortion import check_points
+    from .._checks import check_points
     a = check_points(q, name)
     if n is not None and a.shape[0] != n:
         raise InputError(f"`{name}` has {a.shape[0]} points, expected {n} (board rows*cols)")
