@@ -27,7 +27,7 @@ from contextlib import contextmanager
 
 import numpy as np
 
-from lenscal.baselines import fccm, nmldc
+from lenscal.methods import fccm, nmldc
 from lenscal.evaluate import evaluate
 from lenscal.synthetic import simulate
 

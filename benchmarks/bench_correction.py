@@ -1,4 +1,4 @@
-"""Speed and accuracy of MLDC step 1 (lenscal.correction.correct_points, paper eq. 12).
+"""Speed and accuracy of MLDC step 1 (lenscal.methods.correction.correct_points, paper eq. 12).
 
 Prints:
 1. per-view time of ``correct_points`` on the 15 training views (28x40 corners) of
@@ -30,8 +30,9 @@ import time
 import numpy as np
 import scipy.sparse as sp
 
-from lenscal import correction, methods
-from lenscal.correction import correct_points, correction_problem
+from lenscal._runtime import single_thread_blas
+from lenscal.methods import correction, mldc
+from lenscal.methods.correction import correct_points, correction_problem
 from lenscal.evaluate import field_error
 from lenscal.estimation.lm import solve_normal
 from lenscal.synthetic import simulate
@@ -146,9 +147,9 @@ def main(argv=None):
             s = simulate("hard", sigma, rng=seed)
             row = []
             for mm in ("auto", None):
-                with correct_points_options(max_move=mm), methods.single_thread_blas():
+                with correct_points_options(max_move=mm), single_thread_blas():
                     c0 = time.process_time()
-                    c = methods.mldc(s.train)
+                    c = mldc(s.train)
                     t = time.process_time() - c0
                 fe = field_error(c.distortion, s.camera.distortion, s.camera.image_size)["rms"]
                 row.append((fe, t))

@@ -132,7 +132,7 @@ def main(argv=None):
     a = ap.parse_args(argv)
     cv2.setNumThreads(1)
     try:
-        from lenscal.methods import single_thread_blas
+        from lenscal._runtime import single_thread_blas
         ctx = single_thread_blas()
     except (ImportError, AttributeError):
         import contextlib

@@ -7,7 +7,8 @@ import numpy as np
 import pytest
 
 from lenscal import EstimationError, InputError, OpenCVModel, PolynomialModel
-from lenscal.baselines import BASELINES, fccm, line_distances, nmldc
+from lenscal.methods import BASELINES, fccm, nmldc
+from lenscal.methods.nmldc import line_distances
 from lenscal.evaluate import evaluate, field_errors, parameter_errors
 from lenscal.synthetic import simulate
 
@@ -162,7 +163,7 @@ def test_signatures_and_option_validation(sim_soft):
 
 # --------------------------------------------------------------------------- NMLDC: exact Jacobian, solver
 def test_jacobian_derivatives_match_finite_differences():
-    from lenscal.baselines import _jacobian_derivatives
+    from lenscal.methods.nmldc import _jacobian_derivatives
     rng = np.random.default_rng(0)
     for cfg in (dict(radial=2, tangential=True, prism=False), dict(radial=4, tangential=True, prism=True),
                 dict(radial=1, tangential=False, prism=False)):
@@ -185,7 +186,8 @@ def test_jacobian_derivatives_match_finite_differences():
 def test_nmldc_straightness_jacobian_is_exact(monkeypatch, normalise):
     """The LM's Jacobian (line fits eliminated; the observed-image factor differentiated in
     closed form) against central differences of its own residuals."""
-    import lenscal.estimation.lm as L
+    import importlib
+    L = importlib.import_module("lenscal.methods.nmldc")  # the module (the package attribute is the function)
     sim = simulate("hard", 0.3, rng=1, n_train=4, n_test=1)
     seen = {}
     real = L.levenberg_marquardt
@@ -195,7 +197,7 @@ def test_nmldc_straightness_jacobian_is_exact(monkeypatch, normalise):
             seen["f"], seen["x"] = residual, np.array(x0, float)
         return real(residual, x0, **kw)
 
-    monkeypatch.setattr(L, "levenberg_marquardt", spy)  # nmldc imports it at call time
+    monkeypatch.setattr(L, "levenberg_marquardt", spy)
     nmldc(sim.train, normalise=normalise)
     f, x = seen["f"], seen["x"] + np.array([0.01, 0.005, 0.001, -0.001, 3.0, -2.0])
     r, J = f(x, True)

@@ -1,10 +1,10 @@
-"""lenscal.correction: MLDC step 1 (paper eq. 12) and its known ill-posedness."""
+"""lenscal.methods.correction: MLDC step 1 (paper eq. 12) and its known ill-posedness."""
 import numpy as np
 import pytest
 import scipy.sparse as sp
 
 from lenscal.board import Board
-from lenscal.correction import PARAMETRISATIONS, correct_points, correction_problem
+from lenscal.methods.correction import PARAMETRISATIONS, correct_points, correction_problem
 from lenscal.errors import InputError
 from lenscal.evaluate import field_error
 from lenscal.estimation.invariants import cross_ratio_residuals, point_line_distances, straightness
@@ -104,7 +104,7 @@ def test_pcg_solver_falls_back_to_the_direct_solver_and_retries_later():
 def test_cg_on_the_jacobian_matches_a_dense_solve(weighted):
     """The matrix-free path (the LM hands the Jacobian, CG runs on J^T (w (J p)) + damping p,
     the preconditioner's blocks from J) solves the same damped system as the assembled one."""
-    from lenscal.correction import _EqJacobian
+    from lenscal.methods.correction import _EqJacobian
     board = Board(rows=12, cols=16)
     q = with_gaps(small_view("hard", 0.2, rng=4, board=board), board)
     p = correction_problem(q, board, linear_solver="pcg")
@@ -157,7 +157,7 @@ def test_max_move_keeps_the_corners_near_the_detected_ones():
 def test_blocked_band_solve_matches_lapack():
     from scipy.linalg import lapack
 
-    from lenscal.correction import _band_upper_solve_t
+    from lenscal.methods.correction import _band_upper_solve_t
     rng = np.random.default_rng(2)
     for n, kd, m in ((250, 40, 9), (240, 40, 12), (100, 5, 3), (300, 33, 40)):
         ab = np.asfortranarray(0.1 * rng.normal(size=(kd + 1, n)))

@@ -334,7 +334,7 @@ def test_metric_options_and_missing_K(sim_soft_clean):
 
 # --------------------------------------------------------------------------- vectorised poses
 def _opencv_calib(sim):
-    from lenscal.baselines import fccm
+    from lenscal.methods import fccm
     return fccm(sim.train)
 
 

@@ -1,9 +1,9 @@
-"""Closed forms of lenscal.fit (eq. 15) against a direct least-squares solve."""
+"""Closed forms of lenscal.methods.fit (eq. 15) against a direct least-squares solve."""
 import numpy as np
 import pytest
 
 from lenscal.models import OpenCVModel, PolynomialModel
-from lenscal.fit import fit_closed_form
+from lenscal.methods.fit import fit_closed_form
 
 
 def _pairs(model, rng, n=400):

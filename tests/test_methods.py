@@ -154,7 +154,7 @@ def test_centre_prior_weight_follows_the_fits_noise(sim_hard):
 def test_full_refinement_reaches_the_homography_fit_optimum():
     """Starting the full refinement from the closed form (default) or from the homography-
     constrained fit (the longer route) ends at the same optimum: equal cost and field error."""
-    from lenscal.refine import refine_full
+    from lenscal.methods.refine import refine_full
     sim = simulate("soft", 0.5, rng=3)
     direct = hmldc(sim.train)
     staged = hmldc(sim.train, refine="none")
@@ -172,7 +172,7 @@ def test_full_refinement_reaches_the_homography_fit_optimum():
 
 def test_centre_held_at_the_border_is_a_warning():
     """A centre the barrier holds at the image border is reported (the data would move it out)."""
-    from lenscal.methods import centre_border_warning
+    from lenscal.methods.common import centre_border_warning
     assert centre_border_warning((319.5, 239.5), SIZE) is None
     assert centre_border_warning((1.0, 1.0), SIZE) is None and centre_border_warning((638.0, 478.0), SIZE) is None
     for c in ((0.0, 240.0), (639.0, 100.0), (300.0, 0.2), (300.0, 478.5)):

@@ -1,13 +1,13 @@
-"""The full refinement's vectorised residual and Jacobian (lenscal.refine._PaddedProblem): against
+"""The full refinement's vectorised residual and Jacobian (lenscal.methods.refine._PaddedProblem): against
 an independent per-view evaluation, finite differences, and dense normal equations; and the
 default (first-order) refinement against the exact-transfer one."""
 import numpy as np
 import pytest
 
 from lenscal.models import PolynomialModel
-from lenscal.fit import _FirstOrderTransfer
+from lenscal.methods.fit import _FirstOrderTransfer
 from lenscal.estimation.pinhole import project
-from lenscal.refine import _PaddedProblem, refine_full
+from lenscal.methods.refine import _PaddedProblem, refine_full
 from lenscal.synthetic import simulate
 
 SIZE = (640, 480)

@@ -957,7 +957,7 @@ def _resolve_method(method):
         from .methods import METHODS
         table = dict(METHODS)
         try:
-            from .baselines import BASELINES
+            from .methods.fccm import BASELINES
             for k, f in BASELINES.items():
                 table.setdefault(k, f)
         except ImportError:

@@ -151,7 +151,7 @@ def _method_table() -> dict:
     from .methods import METHODS
     table = dict(METHODS)
     try:
-        from .baselines import BASELINES
+        from .methods.fccm import BASELINES
     except ImportError:  # pragma: no cover - baselines are part of the package
         BASELINES = {}
     for k, f in BASELINES.items():

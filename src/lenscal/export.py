@@ -8,8 +8,8 @@ calibration's camera matrix ``K`` kept, and reports how far it is from ours — 
 approximation:
 
 - fit: a grid over the whole captured image (every ``grid_step`` px, borders included) gives
-  pairs (distorted q, ideal U(q)) from our model; closed-form start (:func:`lenscal.fit.fit_closed_form`)
-  then LM (:func:`lenscal.fit.fit_pairs`) with the centre fixed at ``(cx, cy)`` and scale ``(fx, fy)``.
+  pairs (distorted q, ideal U(q)) from our model; closed-form start (:func:`lenscal.methods.fit.fit_closed_form`)
+  then LM (:func:`lenscal.methods.fit.fit_pairs`) with the centre fixed at ``(cx, cy)`` and scale ``(fx, fy)``.
 - error, measured at *every pixel* of the captured image: ``|D_cv(U(q)) - q|`` (distorted image,
   ``rms_px``/``max_px``, the numbers written as ``conversion_error_px: {rms, max}``), and
   ``|U_cv(q) - U(q)|`` (ideal image, ``max_ideal_px``: what ``cv2.undistortPoints`` would differ by).
@@ -31,7 +31,7 @@ from ._io import dumps, write_atomic
 from .calibration import Calibration
 from .models import OpenCVModel
 from .errors import EstimationError, InputError
-from .fit import fit_closed_form, fit_pairs
+from .methods.fit import fit_closed_form, fit_pairs
 
 __all__ = ["OpenCVConversion", "convert_to_opencv", "export_opencv", "export_ros", "export_json",
            "write_export", "EXPORT_FORMATS"]
@@ -167,7 +167,7 @@ def convert_to_opencv(calib: Calibration, *, coefficients=None, grid_step=8.0, m
 
     Without the rational terms k4..k6 the OpenCV model is linear in its coefficients, so the
     closed form (eq. 15 applied to OpenCV's direction) is already the least-squares optimum; LM
-    (:func:`lenscal.fit.fit_pairs`, centre fixed) confirms it. With them the problem is nearly
+    (:func:`lenscal.methods.fit.fit_pairs`, centre fixed) confirms it. With them the problem is nearly
     degenerate (the denominator duplicates the numerator's terms): LM buys a slightly lower RMS
     with huge, cancelling coefficients and sometimes a *larger* worst case or a pole inside the
     image. So the rational fit is kept only if it lowers the every-pixel maximum error by at least

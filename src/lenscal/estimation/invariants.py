@@ -19,7 +19,7 @@ module uses the **eq. 9/11 sign, ``+d``**; the normal is oriented so that ``d <=
 entry; the scatter matrix is ``sum(v^2) - (sum v)^2/m``, which is what is used here. The line's
 normal is the eigenvector of M's *smallest* eigenvalue; for fixed points this total-least-squares
 line is already the exact minimiser of eq. 9, so eqs. 10–11 need no refinement here (the joint
-refinement with moving points is :func:`lenscal.correction.correct_points`).
+refinement with moving points is :func:`lenscal.methods.correction.correct_points`).
 
 Lines are given as a :class:`~lenscal.board.Board` (its rows then its columns, as
 :meth:`Board.lines`) or as a list of point-index arrays of any lengths. Missing points (NaN rows

@@ -37,7 +37,8 @@ import scipy.sparse.linalg as spla
 
 from ..errors import InputError
 
-__all__ = ["LMResult", "levenberg_marquardt", "LOSSES", "solve_normal", "BlockJacobian", "add_dense_rows"]
+__all__ = ["LMResult", "levenberg_marquardt", "LOSSES", "robust_loss", "solve_normal", "BlockJacobian",
+           "add_dense_rows"]
 
 LOSSES = ("linear", "huber", "cauchy")
 
@@ -129,8 +130,9 @@ class BlockJacobian:
         return J if self.extra is None else np.vstack([J, self.extra])
 
 
-def _rho(z, loss):
-    """rho(z) and rho'(z) for squared, scaled residuals z >= 0."""
+def robust_loss(z, loss):
+    """``rho(z)`` and ``rho'(z)`` of ``loss`` ("linear", "huber", "cauchy") for squared, scaled
+    residuals ``z = |r|^2 / f_scale^2 >= 0``; ``rho'`` is the iteratively-reweighted weight."""
     if loss == "linear":
         return z, np.ones_like(z)
     if loss == "huber":
@@ -146,7 +148,7 @@ def _cost_weights(r, loss, f_scale, group):
     if loss == "linear":
         return 0.5 * float(r @ r), None
     sq = (r * r).reshape(-1, group).sum(1) / f_scale ** 2
-    rho, drho = _rho(sq, loss)
+    rho, drho = robust_loss(sq, loss)
     return 0.5 * f_scale ** 2 * float(rho.sum()), np.repeat(drho, group)
 
 

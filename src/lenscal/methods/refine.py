@@ -18,11 +18,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .models import DistortionModel, PolynomialModel
+from ..models import DistortionModel, PolynomialModel
 from .fit import (_ExactTransfer, _schur_theta, _valley_parameterisation, centre_terms,
                   theta_uncertainty)
-from .estimation.lm import BlockJacobian, add_dense_rows, levenberg_marquardt
-from .estimation.pinhole import project_views, rodrigues, rotation_left_jacobian
+from ..estimation.lm import BlockJacobian, add_dense_rows, levenberg_marquardt
+from ..estimation.pinhole import project_views, rodrigues, rotation_left_jacobian
 
 __all__ = ["refine_full", "FullRefinement"]
 
@@ -46,7 +46,7 @@ class _PaddedProblem:
     ``(N, 2).ravel()`` over the observed corners in view order (as the exact path's).
 
     Residual ``r = W (q_p - U(q_obs))``, ``W = (dU/dq at q_obs)^-1`` (see
-    :class:`lenscal.fit._FirstOrderTransfer`), ``q_p = K pi(R_j p + t_j)``; derivatives:
+    :class:`lenscal.methods.fit._FirstOrderTransfer`), ``q_p = K pi(R_j p + t_j)``; derivatives:
     ``dr/dq_p = W``; ``d(R p)/d rvec = -[R p]x J_l`` (:func:`lenscal.estimation.pinhole.rotation_left_jacobian`);
     ``dr/dtheta = -W dU/dtheta`` at ``q_obs + r``.
     """
@@ -135,7 +135,7 @@ def _apply_parameter_jacobian(Gt, T, out):
     """The chain rule to internal parameters over axis 1 of (V, k, 2, n) arrays:
     ``out[:, i] = sum_k T[k, i] Gt[:, k]``. ``out is Gt`` (square ``T``, in place): only the
     columns where ``T`` differs from the identity change (a few for
-    :func:`lenscal.fit._valley_parameterisation`); otherwise ``T`` selects columns (fixed centre)."""
+    :func:`lenscal.methods.fit._valley_parameterisation`); otherwise ``T`` selects columns (fixed centre)."""
     if out is not Gt:
         sel = [int(np.flatnonzero(T[:, i])[0]) for i in range(T.shape[1])]
         if not np.array_equal(T, np.eye(T.shape[0])[:, sel]):
@@ -227,7 +227,7 @@ def refine_full(q_views, p_board, model: DistortionModel, K, rvecs, tvecs, *, im
     """Jointly refine (fx, fy, cx, cy), poses (rvec, tvec per view) and the distortion (+ centre).
 
     ``q_views``: (N, 2) distorted corners per view (NaN = missing); ``p_board``: (N, 3) board points.
-    ``exact`` as in :func:`lenscal.fit.fit_homography_constrained` (default: the first-order
+    ``exact`` as in :func:`lenscal.methods.fit.fit_homography_constrained` (default: the first-order
     transfer of the distorted-image residual, no iterative inverse). ``centre_prior = (c0, w)``:
     Gaussian prior ``w * (centre - c)`` on the distortion centre about ``c`` = the principal point
     (``prior_about="principal_point"``, default: lenses are centred on their optical axis to within

@@ -16,11 +16,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .estimation.linalg import inv2x2
-from .models import DistortionModel, PolynomialModel
-from .errors import EstimationError, InputError
-from .estimation.lm import LMResult, add_dense_rows, levenberg_marquardt
-from .estimation.pinhole import apply_homography
+from ..estimation.linalg import inv2x2
+from ..models import DistortionModel, PolynomialModel
+from ..errors import EstimationError, InputError
+from ..estimation.lm import LMResult, add_dense_rows, levenberg_marquardt, robust_loss
+from ..estimation.pinhole import apply_homography
 
 __all__ = ["fit_closed_form", "fit_pairs", "fit_homography_constrained", "JointFit", "centre_barrier",
            "theta_uncertainty"]
@@ -345,7 +345,7 @@ def fit_homography_constrained(q_views, p_board, model: DistortionModel, H0, *, 
     the centre with ``w = sigma_noise / sigma_centre`` (MAP estimate; vanishes as noise -> 0).
     With ``image_size`` the centre is also kept inside the image by :func:`centre_barrier`.
     ``ftol`` 1e-8: a relative cost change that is a chi^2 change of ~3e-4 on 15 x 1120 corners
-    (as in :func:`lenscal.refine.refine_full`; 1e-12 took 24 instead of 14 LM iterations over
+    (as in :func:`lenscal.methods.refine.refine_full`; 1e-12 took 24 instead of 14 LM iterations over
     both stages on 15 simulated data sets for the same field errors to 3 digits).
     """
     V = len(q_views)
@@ -385,7 +385,7 @@ def fit_homography_constrained(q_views, p_board, model: DistortionModel, H0, *, 
         if loss == "linear":
             return None
         z = np.sum(r2d ** 2, 1) / f_scale ** 2
-        return _rho_prime(z, loss)
+        return robust_loss(z, loss)[1]
 
     def project(hs, jacobian=True):
         xn, dxn_dh = _project_h(hs[view_of], pts_b, jacobian)
@@ -478,11 +478,6 @@ def fit_homography_constrained(q_views, p_board, model: DistortionModel, H0, *, 
     Jx_inv = np.linalg.inv(theta_jac(res.x)[free])  # d x / d theta_free
     S = Jx_inv.T @ np.asarray(res.normal_matrix) @ Jx_inv  # normal matrix of the free theta
     return JointFit(m, Hs, res, view_rms, float(np.sqrt(d2.mean())), free, S, state["inner"])
-
-
-def _rho_prime(z, loss):
-    from .estimation.lm import _rho
-    return _rho(z, loss)[1]
 
 
 def _schur_theta(A, nf, V, block=8):

@@ -1,178 +1,25 @@
-"""The paper's baselines (section 5), behind the method signature ``fn(obs, **options) -> Calibration``.
-
-- :func:`fccm` — full camera calibration method: Zhang's calibration with the distortion estimated
-  jointly with K and the poses (OpenCV's ``calibrateCamera``), k1 k2 p1 p2 by default as in the
-  paper; the result is an :class:`~lenscal.models.base.OpenCVModel`.
-- :func:`nmldc` — non-metric lens-distortion calibration from straight lines (Ahmed & Farag 2005,
-  the paper's ref. [24]): the distortion alone, from the rows and columns of the board having to
-  be straight; then Zhang on the undistorted corners for K. The result is a
-  :class:`~lenscal.models.base.PolynomialModel` (radial 2, tangential).
-
-Options are keyword-only and validated: an unknown option or a bad value raises InputError;
-too few views raises EstimationError.
+"""``nmldc``, the paper's baseline NMLDC: non-metric lens-distortion calibration from straight
+lines (Ahmed & Farag 2005, the paper's ref. [24]): the distortion alone, from the rows and columns
+of the board having to be straight; then Zhang on the undistorted corners for K. The result is a
+:class:`~lenscal.models.PolynomialModel` (radial 2, tangential).
 """
 from __future__ import annotations
 
-import functools
-import inspect
 import time
 
-import cv2
 import numpy as np
 
-from .calibration import Calibration
-from .models import OpenCVModel, PolynomialModel, make_model
-from .errors import EstimationError, InputError
-from .observations import Observations
-from .estimation.pinhole import calibrate_from_homographies, project
+from .._checks import check_flag, check_int
+from ..calibration import Calibration
+from ..errors import EstimationError, InputError
+from ..estimation.lm import LOSSES, levenberg_marquardt
+from ..estimation.pinhole import calibrate_from_homographies
+from ..models import PolynomialModel, make_model
+from ..observations import Observations
+from .fit import centre_barrier
+from .validate import method_entry
 
-__all__ = ["fccm", "nmldc", "BASELINES", "FCCM_VARIANTS", "line_distances"]
-
-
-def _validated(fn):
-    """Unknown keyword options -> InputError naming them (instead of Python's TypeError)."""
-    sig = inspect.signature(fn)
-    allowed = [p for p in sig.parameters if p != "obs"]
-
-    @functools.wraps(fn)
-    def wrapper(obs, *args, **options):
-        if args:
-            raise InputError(f"{fn.__name__} takes its options by keyword only")
-        bad = sorted(set(options) - set(allowed))
-        if bad:
-            raise InputError(f"unknown option(s) {', '.join(bad)} for method {fn.__name__!r}; "
-                             f"known: {', '.join(allowed)}")
-        return fn(obs, **options)
-
-    return wrapper
-
-
-def _check_obs(obs, need_views=3, need_points=6):
-    if not isinstance(obs, Observations):
-        raise InputError(f"`obs` must be lenscal.Observations, got {type(obs).__name__}")
-    usable = [v for v in obs.views if v.count >= need_points]
-    if len(usable) < need_views:
-        raise EstimationError(f"need at least {need_views} views with {need_points}+ corners, got {len(usable)}")
-    if len(usable) < len(obs.views):
-        bad = [v.name for v in obs.views if v.count < need_points]
-        raise EstimationError(f"views {', '.join(bad)} have fewer than {need_points} corners; drop them")
-
-
-def _flag(v, name):
-    if not isinstance(v, (bool, np.bool_)):
-        raise InputError(f"option `{name}` must be true or false, got {v!r}")
-    return bool(v)
-
-
-def _positive_int(v, name):
-    if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
-        raise InputError(f"option `{name}` must be a positive integer, got {v!r}")
-    return int(v)
-
-
-# --------------------------------------------------------------------------- FCCM
-FCCM_VARIANTS = {
-    # name: (number of OpenCV coefficients kept, calibrateCamera flags)
-    "k1k2p1p2": (4, cv2.CALIB_FIX_K3),
-    "k3": (5, 0),
-    "rational": (8, cv2.CALIB_RATIONAL_MODEL),
-    "thin_prism": (12, cv2.CALIB_THIN_PRISM_MODEL),
-    "rational_thin_prism": (12, cv2.CALIB_RATIONAL_MODEL | cv2.CALIB_THIN_PRISM_MODEL),
-}
-
-
-@_validated
-def fccm(obs: Observations, *, variant="k1k2p1p2", fix_principal_point=False, fix_aspect_ratio=False,
-         max_iter=500, eps=1e-14) -> Calibration:
-    """Full camera calibration method (FCCM): Zhang's closed form then one LM over K, the poses and
-    the distortion together (OpenCV ``calibrateCameraExtended``), the distortion centre being the
-    principal point.
-
-    Options:
-
-    - ``variant``: which OpenCV coefficients are estimated —
-      ``"k1k2p1p2"`` (default, the paper's second-order radial + tangential, ``CALIB_FIX_K3``, n=4),
-      ``"k3"`` (+k3, n=5), ``"rational"`` (k1..k6 p1 p2, n=8),
-      ``"thin_prism"`` (k1 k2 p1 p2 k3 + s1..s4, k4..k6 held at 0, n=12),
-      ``"rational_thin_prism"`` (all 12).
-    - ``fix_principal_point``, ``fix_aspect_ratio``: OpenCV's flags of the same names.
-    - ``max_iter`` / ``eps``: LM termination (OpenCV's default of 30 iterations is raised; ``eps``
-      is OpenCV's relative parameter-change threshold).
-
-    Returns a Calibration whose ``distortion`` is an :class:`OpenCVModel` (centre = (cx, cy),
-    scale = (fx, fy)), ``camera_matrix`` K (zero skew), the training ``poses`` and diagnostics:
-    ``rms_px`` (OpenCV's RMS reprojection error), ``view_rms_px`` (OpenCV's per-view errors),
-    ``rms_px_lenscal`` (the same RMS recomputed with lenscal's model, a consistency check),
-    standard deviations of the intrinsics. Undistortion goes through the model's converged Newton
-    inverse (:meth:`DistortionModel.undistort`), never OpenCV's fixed 5 iterations.
-    Note: OpenCV's calibration stores points in float32 internally (~1e-5 px quantisation).
-    """
-    t0 = time.perf_counter()
-    if variant not in FCCM_VARIANTS:
-        raise InputError(f"option `variant` must be one of {', '.join(FCCM_VARIANTS)}, got {variant!r}")
-    fix_principal_point = _flag(fix_principal_point, "fix_principal_point")
-    fix_aspect_ratio = _flag(fix_aspect_ratio, "fix_aspect_ratio")
-    max_iter = _positive_int(max_iter, "max_iter")
-    try:
-        eps = float(eps)
-    except (TypeError, ValueError):
-        raise InputError(f"option `eps` must be a non-negative number, got {eps!r}") from None
-    if not (np.isfinite(eps) and eps >= 0):
-        raise InputError(f"option `eps` must be a non-negative number, got {eps!r}")
-    options = dict(variant=variant, fix_principal_point=fix_principal_point, fix_aspect_ratio=fix_aspect_ratio,
-                   max_iter=max_iter, eps=eps)
-    _check_obs(obs)
-    n, flags = FCCM_VARIANTS[variant]
-    if fix_principal_point:
-        flags |= cv2.CALIB_FIX_PRINCIPAL_POINT
-    if fix_aspect_ratio:
-        flags |= cv2.CALIB_FIX_ASPECT_RATIO
-    p3 = obs.board.object_points()
-    obj, img, masks = [], [], []
-    for v in obs.views:
-        ok = v.valid
-        masks.append(ok)
-        obj.append(np.ascontiguousarray(p3[ok], np.float64))
-        img.append(np.ascontiguousarray(v.corners[ok], np.float64))
-    crit = (cv2.TERM_CRITERIA_COUNT + cv2.TERM_CRITERIA_EPS, max_iter, eps)
-    K0 = None
-    if fix_aspect_ratio or fix_principal_point:  # these flags read the initial K
-        w, h = obs.image_size
-        f0 = float(max(w, h))
-        K0 = np.array([[f0, 0, (w - 1) / 2.0], [0, f0, (h - 1) / 2.0], [0, 0, 1.0]])
-    try:
-        out = cv2.calibrateCameraExtended(obj, img, tuple(int(s) for s in obs.image_size), K0, None,
-                                          flags=flags, criteria=crit)
-    except cv2.error as e:
-        raise EstimationError(f"fccm: OpenCV calibration failed: {str(e).strip().splitlines()[-1]}") from None
-    rms, K, dist, rvecs, tvecs, std_in, _std_ex, per_view = out
-    K = np.asarray(K, float)
-    dist = np.asarray(dist, float).ravel()
-    coeffs = np.zeros(n)
-    coeffs[: min(n, dist.size)] = dist[:n]
-    if not (np.all(np.isfinite(K)) and np.all(np.isfinite(coeffs))):
-        raise EstimationError("fccm: OpenCV calibration returned non-finite parameters")
-    model = OpenCVModel(coeffs, centre=(K[0, 2], K[1, 2]), scale=(K[0, 0], K[1, 1]), n=n)
-    poses, sq, view_rms_ours = {}, [], {}
-    for j, v in enumerate(obs.views):
-        rv, tv = np.ravel(rvecs[j]), np.ravel(tvecs[j])
-        poses[v.name] = {"rvec": rv.tolist(), "tvec": tv.tolist()}
-        qd = model.distort(project(p3[masks[j]], K, rv, tv))
-        d2 = np.sum((qd - v.corners[masks[j]]) ** 2, 1)
-        sq.append(d2)
-        view_rms_ours[v.name] = float(np.sqrt(d2.mean()))
-    std_in = np.asarray(std_in, float).ravel()
-    std_names = ["fx", "fy", "cx", "cy"] + list(OpenCVModel._NAMES[:min(12, max(0, std_in.size - 4))])
-    diag = {"rms_px": float(rms),
-            "view_rms_px": {v.name: float(np.ravel(per_view)[j]) for j, v in enumerate(obs.views)},
-            "rms_px_lenscal": float(np.sqrt(np.concatenate(sq).mean())),
-            "view_rms_px_lenscal": view_rms_ours,
-            "std": {k: float(s) for k, s in zip(std_names, std_in) if k in ("fx", "fy", "cx", "cy")
-                    or k in model.param_names},
-            "opencv_flags": int(flags), "criteria": {"max_iter": max_iter, "eps": eps},
-            "seconds": time.perf_counter() - t0}
-    return Calibration(distortion=model, image_size=obs.image_size, camera_matrix=K, board=obs.board,
-                       method="fccm", options=options, diagnostics=diag, poses=poses)
+__all__ = ["nmldc", "line_distances"]
 
 
 # --------------------------------------------------------------------------- NMLDC: line geometry
@@ -373,7 +220,7 @@ def _closed_form_k1_p1(q_views, board, template: PolynomialModel, rounds=3):
     return model
 
 
-@_validated
+@method_entry
 def nmldc(obs: Observations, *, radial=2, tangential=True, fix_centre=False, scale="auto",
           normalise="observed", loss="linear", f_scale=1.0, max_iter=200) -> Calibration:
     """Non-metric lens-distortion calibration (NMLDC) from straight lines, after Ahmed & Farag
@@ -431,13 +278,11 @@ def nmldc(obs: Observations, *, radial=2, tangential=True, fix_centre=False, sca
     Options: ``radial`` 1-4, ``tangential`` (p1, p2), ``fix_centre``, ``scale`` (normalisation px
     during the fit, "auto" = half-diagonal), ``normalise``, ``loss``, ``f_scale``, ``max_iter``.
     """
-    from .fit import centre_barrier
-    from .estimation.lm import LOSSES, levenberg_marquardt
     t0 = time.perf_counter()
     if isinstance(radial, bool) or not isinstance(radial, (int, np.integer)) or not 1 <= radial <= 4:
         raise InputError(f"option `radial` must be an integer 1..4 (k1 is needed), got {radial!r}")
-    tangential = _flag(tangential, "tangential")
-    fix_centre = _flag(fix_centre, "fix_centre")
+    tangential = check_flag(tangential, "option `tangential`")
+    fix_centre = check_flag(fix_centre, "option `fix_centre`")
     if normalise not in ("observed", "extent", "none"):
         raise InputError(f"option `normalise` must be 'observed', 'extent' or 'none', got {normalise!r}")
     if loss not in LOSSES:
@@ -448,11 +293,9 @@ def nmldc(obs: Observations, *, radial=2, tangential=True, fix_centre=False, sca
         raise InputError(f"option `f_scale` must be a positive number, got {f_scale!r}") from None
     if not (np.isfinite(f_scale) and f_scale > 0):
         raise InputError(f"option `f_scale` must be a positive number, got {f_scale!r}")
-    max_iter = _positive_int(max_iter, "max_iter")
+    max_iter = check_int(max_iter, "option `max_iter`", 1)
     options = dict(radial=int(radial), tangential=tangential, fix_centre=fix_centre, scale=scale,
                    normalise=normalise, loss=loss, f_scale=f_scale, max_iter=max_iter)
-    if not isinstance(obs, Observations):
-        raise InputError(f"`obs` must be lenscal.Observations, got {type(obs).__name__}")
     w_img, h_img = obs.image_size
     if scale is None or scale == "auto":
         scale_px = float(np.hypot(w_img, h_img)) / 2
@@ -463,7 +306,6 @@ def nmldc(obs: Observations, *, radial=2, tangential=True, fix_centre=False, sca
             raise InputError(f"option `scale` must be a number of pixels or 'auto', got {scale!r}") from None
         if not (np.isfinite(scale_px) and scale_px > 0):
             raise InputError(f"option `scale` must be positive, got {scale!r}")
-    _check_obs(obs)
     template = make_model("polynomial", centre=((w_img - 1) / 2.0, (h_img - 1) / 2.0), scale=scale_px,
                           radial=int(radial), tangential=tangential, prism=False)
     q_views = [v.corners for v in obs.views]
@@ -598,6 +440,3 @@ def nmldc(obs: Observations, *, radial=2, tangential=True, fix_centre=False, sca
     diag["seconds"] = time.perf_counter() - t0
     return Calibration(distortion=model, image_size=obs.image_size, camera_matrix=K, board=obs.board,
                        method="nmldc", options=options, diagnostics=diag, poses=poses)
-
-
-BASELINES = {"fccm": fccm, "nmldc": nmldc}

@@ -206,10 +206,10 @@ import scipy.linalg
 import scipy.sparse as sp
 from scipy.linalg import blas, lapack
 
-from .board import Board
-from .errors import InputError
-from .estimation.invariants import check_corners, cross_ratio, fit_lines_hesse
-from .estimation.lm import levenberg_marquardt
+from ..board import Board
+from ..errors import InputError
+from ..estimation.invariants import check_corners, cross_ratio, fit_lines_hesse
+from ..estimation.lm import levenberg_marquardt
 
 __all__ = ["CorrectionResult", "correct_points", "correction_problem", "CorrectionProblem",
            "PARAMETRISATIONS", "LINEAR_SOLVERS"]

@@ -1,0 +1,151 @@
+"""Stages shared by the metric methods: the model template, the closed-form start, and the
+finish (Zhang on the undistorted corners, the optional full refinement, the Calibration with its
+diagnostics and warnings).
+"""
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from ..calibration import Calibration
+from ..errors import EstimationError, InputError
+from ..estimation.pinhole import apply_homography, calibrate_from_homographies, fit_homographies_dlt
+from ..models import DistortionModel, PolynomialModel, make_model
+from .fit import fit_closed_form
+
+__all__ = ["model_template", "initial_model", "finish", "centre_border_warning", "fit_summary"]
+
+
+def model_template(obs, model, radial, tangential, prism, scale):
+    if model != "polynomial":
+        raise InputError(f"this method fits the paper's polynomial model; got model={model!r}")
+    w, h = obs.image_size
+    if scale is None or scale == "auto":
+        scale = float(np.hypot(w, h)) / 2  # fixed image-based scale until a focal length is known
+    try:
+        scale = float(scale)
+    except (TypeError, ValueError):
+        raise InputError(f"option `scale` must be a number of pixels or 'auto', got {scale!r}") from None
+    if not (np.isfinite(scale) and scale > 0):
+        raise InputError(f"option `scale` must be positive, got {scale!r}")
+    centre = ((w - 1) / 2.0, (h - 1) / 2.0)
+    return make_model("polynomial", centre=centre, scale=scale, radial=radial, tangential=tangential,
+                      prism=prism)
+
+
+def initial_model(q_views, p2, template: DistortionModel, *, rounds=2):
+    """Closed-form start: alternate per-view homographies (linear DLT) fitted to the current
+    undistorted corners and eq. 15 on the pairs (observed, H_j p), centre at the image centre."""
+    m = template
+    q_d = np.stack(q_views)
+    flat = q_d.reshape(-1, 2)
+    Hs = fit_homographies_dlt(p2, q_d)
+    for _ in range(rounds):
+        q_p = np.concatenate([apply_homography(H, p2) for H in Hs])
+        m = fit_closed_form(flat, q_p, m)
+        Hs = fit_homographies_dlt(p2, m.undistort(flat).reshape(q_d.shape))
+    return m, list(Hs)
+
+
+def finish(obs, model, method, options, diagnostics, t0, *, homographies=None, refine=None, loss="linear",
+            f_scale=1.0, fix_centre=False, centre_prior=None, centre_sigma=None):
+    """Zhang on the undistorted corners (closed form from the fitted homographies when given, else
+    from their DLT homographies; then ML on the ideal pixels), optional full refinement, then the
+    Calibration."""
+    p3 = obs.board.object_points()
+    q_ideal = [model.undistort(v.corners) for v in obs.views]
+    # before the full refinement Zhang's closed form is start enough (its own ML step would only
+    # be redone there: same optimum, 8 % faster)
+    pin = calibrate_from_homographies(q_ideal, p3, homographies, obs.image_size,
+                                      max_iter=0 if refine == "full" else 50)
+    K, rvecs, tvecs = pin.K, pin.rvecs, pin.tvecs
+    if not (np.all(np.isfinite(K)) and K[0, 0] > 0 and K[1, 1] > 0 and np.all(np.isfinite(model.coeffs))):
+        raise EstimationError(f"{method}: the pinhole calibration on the undistorted corners failed "
+                              f"(fx={K[0, 0]:.4g}, fy={K[1, 1]:.4g}); the distortion estimate is unusable")
+    diagnostics["pinhole_rms_px"] = pin.rms
+    if refine == "full":
+        from .refine import refine_full
+        q_views = [v.corners for v in obs.views]
+        rf = refine_full(q_views, p3, model, K, rvecs, tvecs, image_size=obs.image_size, loss=loss, f_scale=f_scale,
+                         fix_centre=fix_centre, centre_prior=centre_prior, centre_sigma=centre_sigma)
+        model, K, rvecs, tvecs = rf.model, rf.K, rf.rvecs, rf.tvecs
+        record_refinement(diagnostics, rf, obs, fix_centre)
+    if isinstance(model, PolynomialModel) and model.scale[0] == model.scale[1]:
+        old = model
+        model = model.rescaled(float(np.sqrt(K[0, 0] * K[1, 1])))  # coefficients on the focal length
+        for u in (diagnostics.get("distortion_fit", {}).get("uncertainty"),
+                  diagnostics.get("refine", {}).get("uncertainty")):
+            if u is not None:
+                _rescale_uncertainty(u, old, model)
+    poses = {v.name: {"rvec": rvecs[j].tolist(), "tvec": tvecs[j].tolist()} for j, v in enumerate(obs.views)}
+    diagnostics["seconds"] = time.perf_counter() - t0
+    return Calibration(distortion=model, image_size=obs.image_size, camera_matrix=K, board=obs.board,
+                       method=method, options=options, diagnostics=diagnostics, poses=poses)
+
+
+def record_refinement(diagnostics, rf, obs, fix_centre):
+    """Store the full refinement's diagnostics; when the distortion was fitted there (hmldc's
+    default path, ``distortion_fit["stage"] == "refine"``) also as ``distortion_fit``, with the
+    distortion's marginal uncertainty; warnings for a centre held at the border, no convergence,
+    or views that fit far worse than the rest."""
+    d = rf.diagnostics
+    diagnostics["refine"] = d
+    warnings = [] if fix_centre else [centre_border_warning(rf.model.centre, obs.image_size)]
+    fit = diagnostics.get("distortion_fit")
+    if isinstance(fit, dict) and fit.get("stage") == "refine":
+        fit.update({k: d[k] for k in ("success", "status", "message", "iterations", "cost", "rms_px")},
+                   view_rms_px=dict(zip(obs.names, d["view_rms_px"])), noise_estimate_px=d["noise_px"],
+                   uncertainty=_marginal(d["uncertainty"], rf.model.theta_names))
+        if not d["success"]:
+            warnings.append(f"distortion fit did not converge: {d['message']}")
+    # a view fitting far worse than the rest (RMS over 4x the median view's and over 0.5 px; the
+    # real data sets here stay below 2.7x): a degenerate or misdetected view
+    typical = float(np.median(d["view_rms_px"]))
+    bad = [f"{name} ({rms:.2f} px)" for name, rms in zip(obs.names, d["view_rms_px"])
+           if rms > max(4 * typical, 0.5)]
+    if bad:
+        warnings.append(f"views fitting far worse than the rest (median view {typical:.2f} px): "
+                        f"{', '.join(bad)}; check their corners or drop them")
+    diagnostics.setdefault("warnings", []).extend(w for w in warnings if w)
+    if not diagnostics["warnings"]:
+        del diagnostics["warnings"]
+
+
+def centre_border_warning(centre, image_size, margin=1.0):
+    """The warning for a distortion centre within ``margin`` px of the image border (where the
+    barrier of :func:`lenscal.methods.fit.centre_barrier` holds it), else None."""
+    c, (w, h) = np.asarray(centre, float), image_size
+    if min(c[0], c[1]) >= margin and c[0] <= w - 1 - margin and c[1] <= h - 1 - margin:
+        return None
+    return (f"distortion centre ({c[0]:.1f}, {c[1]:.1f}) is held at the image border: the data would move "
+            f"it further out, so they barely determine it (narrow field of view, little distortion?); "
+            f"fix_centre=True or a smaller centre_sigma pins it")
+
+
+def _marginal(u: dict, names) -> dict:
+    """The part of an uncertainty dict (:func:`lenscal.methods.fit.theta_uncertainty`) for ``names``: the
+    marginal standard deviations and correlations (K and poses integrated out, not fixed); the
+    condition number stays that of the whole problem."""
+    idx = [u["names"].index(n) for n in names if n in u["names"]]
+    corr = np.asarray(u["correlation"])[np.ix_(idx, idx)]
+    return dict(u, names=[u["names"][i] for i in idx], std=[u["std"][i] for i in idx], correlation=corr.tolist(),
+                marginal_of="refine")
+
+
+def _rescale_uncertainty(u: dict, old: PolynomialModel, new: PolynomialModel) -> None:
+    """Express the standard deviations of ``u`` on ``new``'s scale (correlations are unchanged)."""
+    f = new.scale[0] / old.scale[0]
+    std = list(u["std"])
+    for i, name in enumerate(u["names"]):
+        if name.startswith("k") and name[1:].isdigit():
+            std[i] = float(std[i] * f ** (2 * int(name[1:])))
+        elif name[0] in "ps" and name[1:].isdigit():
+            std[i] = float(std[i] * f)
+    u["std"] = std
+    u["scale_px"] = float(new.scale[0])
+
+
+def fit_summary(fit) -> dict:
+    return {"success": fit.lm.success, "status": fit.lm.status, "message": fit.lm.message,
+            "iterations": fit.lm.nit, "cost": fit.lm.cost, "rms_px": fit.rms}

@@ -1,0 +1,56 @@
+"""``mldc``: the paper's method exactly (eq. 12 point correction, eq. 15 closed form, eq. 16 LM,
+then Zhang). Eq. 12 is ill-posed (see ``docs/mldc.md``), so this leaves residual distortion even
+on noise-free data; it is kept to reproduce the paper.
+"""
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from ..calibration import Calibration
+from ..observations import Observations
+from .common import finish, model_template
+from .fit import fit_closed_form, fit_pairs
+from .validate import method_entry
+
+__all__ = ["mldc"]
+
+
+@method_entry
+def mldc(obs: Observations, *, model="polynomial", radial=2, tangential=True, prism=False, fix_centre=False,
+         scale="auto", max_iter=200, correction_max_iter=100, correction_max_move="auto") -> Calibration:
+    """The paper's MLDC exactly: eq. 12 per view, eq. 15 (centre at the image centre), eq. 16 LM
+    over coefficients and centre on all views' pairs, then Zhang on the undistorted corners.
+    ``correction_max_move`` is eq. 12's stopping rule for corners that wander along its flat
+    valley (see :func:`lenscal.methods.correction.correct_points`; ours: the paper only asks for the zero
+    nearest to the detected corners; None = run the LM to its end)."""
+    from .correction import correct_points
+    t0 = time.perf_counter()
+    options = dict(model=model, radial=radial, tangential=tangential, prism=prism, fix_centre=fix_centre,
+                   scale=scale, max_iter=max_iter, correction_max_iter=correction_max_iter,
+                   correction_max_move=correction_max_move)
+    template = model_template(obs, model, radial, tangential, prism, scale)
+    q_d, q_p, steps = [], [], {}
+    for v in obs.views:
+        c = correct_points(v.corners, obs.board, max_iter=correction_max_iter, max_move=correction_max_move)
+        q_d.append(v.corners)
+        q_p.append(c.q_corrected)
+        steps[v.name] = {"success": c.success, "status": c.status, "iterations": c.iterations,
+                         "cost": c.cost, "seconds": c.seconds, "moved_rms_px": c.moved_rms}
+    q_d = np.concatenate(q_d)
+    q_p = np.concatenate(q_p)
+    m0 = fit_closed_form(q_d, q_p, template)
+    m, res = fit_pairs(q_d, q_p, m0, fix_centre=fix_centre, image_size=obs.image_size, max_iter=max_iter)
+    diag = {"correction": steps, "initial": m0.params(),
+            "distortion_fit": {"success": res.success, "status": res.status, "message": res.message,
+                               "iterations": res.nit, "cost": res.cost,
+                               "rms_px": float(np.sqrt(2 * res.cost / max(np.isfinite(q_p).all(1).sum(), 1)))},
+            "warnings": ["mldc follows the paper exactly: eq. 12 has many more exact solutions than the "
+                         "board's homographies, so each view keeps its own projective warp and pixels of "
+                         "residual distortion remain; use hmldc for accuracy"]}
+    stopped = [n for n, s in steps.items() if s["status"] == "max_move"]
+    if stopped:
+        diag["warnings"].append(f"eq. 12 stopped by its corner-motion rule in {len(stopped)} of {len(steps)} views "
+                                f"({', '.join(stopped)}): their corners were wandering along eq. 12's flat valley")
+    return finish(obs, m, "mldc", options, diag, t0)
