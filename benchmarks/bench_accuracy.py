@@ -5,9 +5,9 @@ deg tilt) and seed, ``simulate`` gives 15 training and 5 noise-free test views; 
 calibrates on the training views and is scored on the test views against the truth:
 
 - field RMS (px): residual distortion field over the whole image, after the best homography
-  (:func:`lenscal.evaluate.field_errors`), and over the training boards' convex hull;
+  (:func:`lenscal.evaluation.field_errors`), and over the training boards' convex hull;
 - NCE: Weng's normalized calibration error on the test views (eq. 18 with z^2), "aligned" to the
-  true ideal image (:func:`lenscal.evaluate.nce`, the default with a truth), and "pnp" (estimated
+  true ideal image (:func:`lenscal.evaluation.metrics.nce`, the default with a truth), and "pnp" (estimated
   K, poses by PnP: what one can compute on real data);
 - e_d (px): eq. 17 on the test views, poses by PnP refined on the distorted reprojection error;
 - seconds: calibration time.
@@ -28,8 +28,8 @@ from contextlib import contextmanager
 import numpy as np
 
 from lenscal.methods import fccm, nmldc
-from lenscal.evaluate import evaluate
-from lenscal.synthetic import simulate
+from lenscal.evaluation import evaluate
+from lenscal.evaluation.synthetic import simulate
 
 
 def _methods():

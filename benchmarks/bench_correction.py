@@ -12,7 +12,7 @@ Prints:
    with the largest difference of the corrected corners against the previous default;
 2. one normal-equation solve: CG, the banded-arrow direct solver and the LM's generic
    ``solve_normal`` (SuperLU, minimum-degree ordering);
-3. the field error (``lenscal.evaluate.field_error``, RMS px) of ``mldc`` with the default
+3. the field error (``lenscal.evaluation.metrics.field_error``, RMS px) of ``mldc`` with the default
    ``max_move="auto"`` and with ``max_move=None`` on ``simulate("hard", sigma, rng=seed)``, sigma 0,
    0.5, 1 and seeds 0, 1, 2 (``--seeds`` for more), and the CPU time of ``mldc``.
 
@@ -33,9 +33,9 @@ import scipy.sparse as sp
 from lenscal._runtime import single_thread_blas
 from lenscal.methods import correction, mldc
 from lenscal.methods.correction import correct_points, correction_problem
-from lenscal.evaluate import field_error
+from lenscal.evaluation import field_error
 from lenscal.estimation.lm import solve_normal
-from lenscal.synthetic import simulate
+from lenscal.evaluation.synthetic import simulate
 
 
 def bench_views(sim, **kw):

@@ -2,7 +2,7 @@
 
 1. Simulation: the 20 views of ``simulate("hard", 0, rng=0)`` (train + test; 28 x 40 corners,
    7.5 mm, 640 x 480, strong distortion, tilts 0-70 deg) rendered with exact truth
-   (:func:`lenscal.render.render_view`), clean and with blur 0.7 px + noise sigma 2 grey levels.
+   (:func:`lenscal.evaluation.render.render_view`), clean and with blur 0.7 px + noise sigma 2 grey levels.
    Per condition: boards found by ours (:func:`lenscal.detect.detect_corners`, default) and by
    OpenCV alone (findChessboardCornersSB with NORMALIZE|EXHAUSTIVE|ACCURACY, then the classic
    detector + cornerSubPix; no refinement of ours), corner RMS error vs the truth (over the boards
@@ -33,8 +33,8 @@ import numpy as np
 
 from lenscal.board import Board
 from lenscal.detect import detect_corners, read_image
-from lenscal.render import render_view
-from lenscal.synthetic import simulate, truth_model
+from lenscal.evaluation.render import render_view
+from lenscal.evaluation.synthetic import simulate, truth_model
 
 ROOT = Path(__file__).resolve().parents[1]
 DATA = ROOT.parent / "shared" / "data"

@@ -17,9 +17,9 @@ import cv2
 import numpy as np
 
 from lenscal.models import OpenCVModel
-from lenscal.evaluate import field_error
+from lenscal.evaluation import field_error
 from lenscal.methods import calibrate
-from lenscal.synthetic import simulate
+from lenscal.evaluation.synthetic import simulate
 
 SIZE = (640, 480)
 

@@ -10,12 +10,12 @@ For every dataset of ``../shared/data`` (or ``--data``) with OpenCV's detections
    calibration, for reference) calibrated on each corner set's training views:
 
    - **own corners** — each calibration tested on the held-out views of the corner set it was
-     trained on (as :func:`lenscal.evaluate.cross_validate`); this mixes each detector's noise into
+     trained on (as :func:`lenscal.evaluation.cross_validate`); this mixes each detector's noise into
      its test;
    - **same corners** — both calibrations tested on the SAME held-out corners, once on ours and
      once on OpenCV's: the calibration that is closer to the camera wins on both.
 
-   Metrics (:func:`lenscal.evaluate.evaluate` on the test views, the pose of each test view fitted
+   Metrics (:func:`lenscal.evaluation.metrics.evaluate` on the test views, the pose of each test view fitted
    to its corners): e_d = mean reprojection distance (px), NCE = normalised calibration error;
    means over the folds.
 
@@ -32,7 +32,7 @@ import cv2
 import numpy as np
 
 from lenscal.detect import detect_images, image_files
-from lenscal.evaluate import evaluate, split_views
+from lenscal.evaluation import evaluate, split_views
 from lenscal.methods import calibrate
 from lenscal.observations import Observations, load_observations
 

@@ -29,7 +29,7 @@ from lenscal.models import OpenCVModel
 from lenscal.export import convert_to_opencv
 from lenscal.methods import hmldc
 from lenscal.remap import undistort_image, undistort_maps
-from lenscal.synthetic import simulate, truth_model
+from lenscal.evaluation.synthetic import simulate, truth_model
 
 W, H = 640, 480
 K750 = np.array([[750.0, 0, 320], [0, 750.0, 240], [0, 0, 1]])

@@ -17,11 +17,11 @@ def shared_data() -> Path:
 
 @pytest.fixture(scope="session")
 def sim_hard():
-    from lenscal.synthetic import simulate
+    from lenscal.evaluation.synthetic import simulate
     return simulate("hard", 0.1, rng=0)
 
 
 @pytest.fixture(scope="session")
 def sim_hard_clean():
-    from lenscal.synthetic import simulate
+    from lenscal.evaluation.synthetic import simulate
     return simulate("hard", 0.0, rng=1)

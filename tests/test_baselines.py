@@ -9,8 +9,8 @@ import pytest
 from lenscal import EstimationError, InputError, OpenCVModel, PolynomialModel
 from lenscal.methods import BASELINES, fccm, nmldc
 from lenscal.methods.nmldc import line_distances
-from lenscal.evaluate import evaluate, field_errors, parameter_errors
-from lenscal.synthetic import simulate
+from lenscal.evaluation import evaluate, field_errors, parameter_errors
+from lenscal.evaluation.synthetic import simulate
 
 
 @pytest.fixture(scope="module")

@@ -164,7 +164,7 @@ def test_evaluate_export_undistort(simdir, tmp_path, capsys):
 def test_undistort_images(tmp_path, capsys):
     cv2 = pytest.importorskip("cv2")
     from lenscal.calibration import Calibration, save_model
-    from lenscal.synthetic import truth_model
+    from lenscal.evaluation.synthetic import truth_model
     K = np.array([[750.0, 0, 320], [0, 750, 240], [0, 0, 1]])
     save_model(Calibration(truth_model("hard"), (640, 480), K), tmp_path / "m.json")
     img = np.zeros((480, 640, 3), np.uint8)

@@ -21,8 +21,8 @@ N_VIEWS = 6
 @pytest.fixture(scope="module")
 def photos(tmp_path_factory):
     """A folder of rendered photos (img1.png .. img7.png), a photo without a board, a text file."""
-    from lenscal.render import render_view
-    from lenscal.synthetic import simulate
+    from lenscal.evaluation.render import render_view
+    from lenscal.evaluation.synthetic import simulate
     sim = simulate("soft", 0.0, rng=4, n_train=N_VIEWS, n_test=0, board=BOARD)
     d = tmp_path_factory.mktemp("photos")
     for k, v in enumerate(sim.views[:N_VIEWS]):

@@ -6,10 +6,10 @@ import scipy.sparse as sp
 from lenscal.board import Board
 from lenscal.methods.correction import PARAMETRISATIONS, correct_points, correction_problem
 from lenscal.errors import InputError
-from lenscal.evaluate import field_error
+from lenscal.evaluation import field_error
 from lenscal.estimation.invariants import cross_ratio_residuals, point_line_distances, straightness
 from lenscal.estimation.pinhole import apply_homography, fit_homography
-from lenscal.synthetic import simulate
+from lenscal.evaluation.synthetic import simulate
 
 SMALL = Board(rows=8, cols=10, spacing=7.5, unit="mm")
 

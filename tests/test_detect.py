@@ -10,8 +10,8 @@ from lenscal.board import Board
 from lenscal.detect import (DetectionResult, detect_corners, detect_images, draw_corners, read_image,
                             refine_corners)
 from lenscal.errors import EstimationError, InputError
-from lenscal.render import render_view
-from lenscal.synthetic import simulate
+from lenscal.evaluation.render import render_view
+from lenscal.evaluation.synthetic import simulate
 
 SMALL_K = np.array([[400.0, 0, 159.5], [0, 400.0, 119.5], [0, 0, 1]])
 SMALL_BOARD = Board(rows=6, cols=9, spacing=30.0, unit="mm")

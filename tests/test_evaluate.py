@@ -6,11 +6,10 @@ import numpy as np
 import pytest
 
 from lenscal import Board, Calibration, EstimationError, InputError, Observations, PolynomialModel, View
-from lenscal.evaluate import (as_truth, cross_ratio_error, cross_validate, evaluate, field_errors,
-                              image_grid, nce, parameter_errors, split_views, straightness_error, test_error,
-                              training_region)
+from lenscal.evaluation import (as_truth, cross_ratio_error, cross_validate, evaluate, field_errors, image_grid, nce,
+                                parameter_errors, split_views, straightness_error, test_error, training_region)
 from lenscal.estimation.pinhole import project
-from lenscal.synthetic import save_simulation, simulate
+from lenscal.evaluation.synthetic import save_simulation, simulate
 
 
 # --------------------------------------------------------------------------- fixtures
@@ -366,7 +365,7 @@ def test_vectorised_poses_match_per_view_solvers(sim_soft_noisy, kind):
     """The poses of all views at once (one LM with 6x6 blocks) are those of the per-view solvers:
     PnP = lenscal.estimation.pinhole.solve_pnp (OpenCV's LM), refined = the per-view lenscal.estimation.lm refinement;
     with some corners missing (NaN) too."""
-    from lenscal.evaluate import _view_geometry
+    from lenscal.evaluation.metrics import view_geometry as _view_geometry
     from lenscal.estimation.pinhole import solve_pnp
     cal = perfect(sim_soft_noisy) if kind == "polynomial" else _opencv_calib(sim_soft_noisy)
     corners = [v.corners.copy() for v in sim_soft_noisy.train.views]
@@ -394,7 +393,7 @@ def test_vectorised_poses_match_per_view_solvers(sim_soft_noisy, kind):
 def test_pose_problem_gradient_is_exact(sim_soft_noisy):
     """Analytic normal equations of the vectorised pose LM against central differences of its cost
     along the local increment (rotation applied in the camera frame)."""
-    from lenscal.evaluate import _PoseProblem
+    from lenscal.estimation.poses import PoseProblem as _PoseProblem
     from lenscal.estimation.pinhole import rodrigues
     cal = perfect(sim_soft_noisy)
     obs = sim_soft_noisy.train
@@ -421,7 +420,7 @@ def test_pose_problem_gradient_is_exact(sim_soft_noisy):
 
 def test_shared_geometry_gives_the_same_metrics(sim_soft_noisy):
     """Metrics computed from one shared geometry (as the sweep does) equal the stand-alone ones."""
-    from lenscal.evaluate import _view_geometry
+    from lenscal.evaluation.metrics import view_geometry as _view_geometry
     cal, obs = perfect(sim_soft_noisy), sim_soft_noisy.test
     geo = _view_geometry(cal, obs)
     assert test_error(cal, obs, _geometry=geo)["mean_px"] == pytest.approx(test_error(cal, obs)["mean_px"], rel=1e-12)

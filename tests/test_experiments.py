@@ -204,9 +204,9 @@ def test_checkpoint_and_resume(tmp_path, monkeypatch):
 
 # ------------------------------------------------------------------ points
 def test_subsample_grid_truth_consistent():
-    from lenscal.evaluate import as_truth, nce
+    from lenscal.evaluation import as_truth, nce
     from lenscal.methods import hmldc
-    from lenscal.synthetic import simulate
+    from lenscal.evaluation.synthetic import simulate
     sim = simulate("soft", 0.0, rng=5, n_train=4, n_test=1)
     t = as_truth(sim)
     sub, st = X._subsample_grid(sim.train, t, 9)
@@ -240,7 +240,7 @@ def _write_dataset(folder, name, sim_obs):
 
 
 def test_table1_on_simulated_folders(tmp_path):
-    from lenscal.synthetic import simulate
+    from lenscal.evaluation.synthetic import simulate
     from lenscal.board import Board
     board = Board(rows=6, cols=9, spacing=30.0, unit="mm")
     sim = simulate("soft", 0.2, rng=2, n_train=8, n_test=0, board=board)

@@ -13,7 +13,7 @@ from lenscal.errors import EstimationError, InputError
 from lenscal.export import (OpenCVConversion, _num, convert_to_opencv, export_json, export_opencv,
                             export_ros, write_export)
 from lenscal.remap import undistort_maps
-from lenscal.synthetic import truth_model
+from lenscal.evaluation.synthetic import truth_model
 
 W, H = 640, 480
 K750 = np.array([[750.0, 0, 320], [0, 750.0, 240], [0, 0, 1]])

@@ -6,10 +6,10 @@ import pytest
 from lenscal import Calibration, calibrate
 from lenscal.models import OpenCVModel
 from lenscal.errors import InputError, InsufficientDataError
-from lenscal.evaluate import field_error
+from lenscal.evaluation import field_error
 from lenscal.methods import hmldc
 from lenscal.observations import Observations, View
-from lenscal.synthetic import simulate
+from lenscal.evaluation.synthetic import simulate
 
 SIZE = (640, 480)
 

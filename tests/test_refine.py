@@ -8,7 +8,7 @@ from lenscal.models import PolynomialModel
 from lenscal.methods.fit import _FirstOrderTransfer
 from lenscal.estimation.pinhole import project
 from lenscal.methods.refine import _PaddedProblem, refine_full
-from lenscal.synthetic import simulate
+from lenscal.evaluation.synthetic import simulate
 
 SIZE = (640, 480)
 
@@ -117,7 +117,7 @@ def test_first_order_and_exact_refinements_agree():
     """The default first-order transfer and the exact distorted-image residual reach the same
     calibration: at sigma = 0.5 px the two fitted fields differ by 2e-4 px RMS (the field error
     against the truth is 0.13 px) and the costs by 1e-5 relative (the transfer drops terms in r^2)."""
-    from lenscal.evaluate import field_error
+    from lenscal.evaluation import field_error
     from lenscal.methods import hmldc
     sim = simulate("hard", 0.5, rng=2)
     c = hmldc(sim.train)

@@ -11,7 +11,7 @@ from lenscal.errors import InputError
 from lenscal.estimation.pinhole import project
 from lenscal.remap import (UndistortMaps, load_maps, new_camera_matrix, save_maps, undistort_image,
                            undistort_maps)
-from lenscal.synthetic import simulate, truth_model
+from lenscal.evaluation.synthetic import simulate, truth_model
 
 W, H = 640, 480
 K750 = np.array([[750.0, 0, 320], [0, 750.0, 240], [0, 0, 1]])

@@ -1,4 +1,4 @@
-"""Rendering of chessboard images with exact truth (lenscal.render)."""
+"""Rendering of chessboard images with exact truth (lenscal.evaluation.render)."""
 import cv2
 import numpy as np
 import pytest
@@ -6,8 +6,8 @@ import pytest
 from lenscal.board import Board
 from lenscal.errors import InputError
 from lenscal.estimation.pinhole import homography_from_pose, project
-from lenscal.render import render_simulation, render_view
-from lenscal.synthetic import simulate
+from lenscal.evaluation.render import render_simulation, render_view
+from lenscal.evaluation.synthetic import simulate
 
 K = np.array([[800.0, 0, 319.5], [0, 800.0, 239.5], [0, 0, 1]])
 K_SMALL = np.array([[800.0, 0, 159.5], [0, 800.0, 119.5], [0, 0, 1]])  # for 320x240 renders

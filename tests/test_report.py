@@ -1,5 +1,5 @@
 """lenscal.report: the HTML page (structure, figures, no external resources, numbers taken from
-lenscal.evaluate / lenscal.export), bad input, atomic output, the CLI command, and a real browser
+lenscal.evaluation.metrics / lenscal.export), bad input, atomic output, the CLI command, and a real browser
 (headless Chromium; skipped when no chromium binary is installed)."""
 import argparse
 import base64
@@ -23,7 +23,7 @@ from lenscal.errors import InputError
 from lenscal.methods import hmldc
 from lenscal.observations import Observations, View, save_observations
 from lenscal.report import SECTIONS, make_report, register_cli, write_report
-from lenscal.synthetic import save_simulation, simulate
+from lenscal.evaluation.synthetic import save_simulation, simulate
 
 pytest.importorskip("matplotlib")  # the report's figures (extra "plots"; in "test" too)
 
@@ -44,9 +44,9 @@ def calib(sim):
 
 
 def _board_image(sim, k=0):
-    """A rendered image of view k (a plain pattern if lenscal.render is not there)."""
+    """A rendered image of view k (a plain pattern if lenscal.evaluation.render is not there)."""
     try:
-        from lenscal.render import render_view
+        from lenscal.evaluation.render import render_view
     except ImportError:
         w, h = sim.camera.image_size
         yy, xx = np.mgrid[0:h, 0:w]
@@ -200,7 +200,7 @@ def test_page_size(page):
 
 
 def test_numbers_come_from_evaluate_and_export(page, calib, sim):
-    from lenscal.evaluate import evaluate
+    from lenscal.evaluation import evaluate
     from lenscal.export import convert_to_opencv
     m = evaluate(calib, sim.test, truth=sim, train=sim.train)
     text = " ".join(_parse(page).text)

@@ -4,7 +4,7 @@ import pytest
 
 from lenscal.errors import InputError
 from lenscal.estimation.pinhole import project
-from lenscal.synthetic import LEVELS, load_truth, save_simulation, simulate, truth_model
+from lenscal.evaluation.synthetic import LEVELS, load_truth, save_simulation, simulate, truth_model
 
 
 def test_paper_setup(sim_hard):

@@ -10,7 +10,7 @@ from .models import MODELS, DistortionModel, OpenCVModel, PolynomialModel, make_
 from .errors import EstimationError, InputError, InsufficientDataError, LenscalError
 from .methods import METHODS, calibrate
 from .observations import Observations, View, load_observations, save_observations
-from .synthetic import simulate
+from .evaluation.synthetic import simulate
 
 __version__ = "0.1.0"
 

@@ -2,11 +2,12 @@
 from __future__ import annotations
 
 import json
-import math
 import os
 import stat
 import tempfile
 from pathlib import Path
+
+import numpy as np
 
 from .errors import InputError
 
@@ -76,10 +77,20 @@ def dumps(obj) -> str:
     return json.dumps(obj, indent=1, allow_nan=False) + "\n"
 
 
-def finite_float(v, name: str) -> float:
-    if isinstance(v, bool) or not isinstance(v, (int, float)):
-        raise InputError(f"{name} must be a number, got {v!r}")
-    f = float(v)
-    if not math.isfinite(f):
-        raise InputError(f"{name} must be finite, got {v!r}")
-    return f
+def jsonable(v):
+    """``v`` as plain JSON data: numpy arrays and scalars as lists and numbers, non-finite floats as
+    None (JSON has no NaN), dict keys as strings."""
+    if isinstance(v, dict):
+        return {str(k): jsonable(x) for k, x in v.items()}
+    if isinstance(v, (list, tuple)):
+        return [jsonable(x) for x in v]
+    if isinstance(v, np.ndarray):
+        return jsonable(v.tolist())
+    if isinstance(v, (np.bool_,)):
+        return bool(v)
+    if isinstance(v, np.integer):
+        return int(v)
+    if isinstance(v, (float, np.floating)):
+        f = float(v)
+        return f if np.isfinite(f) else None
+    return v

@@ -11,7 +11,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ._checks import check_image_size
-from ._io import dumps, read_json, write_atomic
+from ._io import dumps, jsonable, read_json, write_atomic
 from .board import Board
 from .models import DistortionModel, model_from_dict
 from .errors import InputError
@@ -19,23 +19,6 @@ from .errors import InputError
 __all__ = ["Calibration", "save_model", "load_model", "FORMAT_MODEL"]
 
 FORMAT_MODEL = "lenscal.model/1"
-
-
-def _jsonable(v):
-    if isinstance(v, dict):
-        return {str(k): _jsonable(x) for k, x in v.items()}
-    if isinstance(v, (list, tuple)):
-        return [_jsonable(x) for x in v]
-    if isinstance(v, np.ndarray):
-        return _jsonable(v.tolist())
-    if isinstance(v, (np.bool_,)):
-        return bool(v)
-    if isinstance(v, np.integer):
-        return int(v)
-    if isinstance(v, (float, np.floating)):
-        f = float(v)
-        return f if np.isfinite(f) else None
-    return v
 
 
 @dataclass(frozen=True, eq=False)
@@ -70,11 +53,11 @@ class Calibration:
 
     def to_dict(self) -> dict:
         d = {"format": FORMAT_MODEL, "image_size": [int(self.image_size[0]), int(self.image_size[1])],
-             "method": self.method, "options": _jsonable(self.options),
+             "method": self.method, "options": jsonable(self.options),
              "distortion": self.distortion.to_dict(),
              "camera_matrix": None if self.camera_matrix is None else np.asarray(self.camera_matrix).tolist(),
              "board": None if self.board is None else self.board.to_dict(),
-             "poses": _jsonable(self.poses), "diagnostics": _jsonable(self.diagnostics)}
+             "poses": jsonable(self.poses), "diagnostics": jsonable(self.diagnostics)}
         return d
 
     @classmethod

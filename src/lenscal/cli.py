@@ -155,7 +155,7 @@ def _cmd_undistort_points(args) -> int:
 
 
 def _cmd_simulate(args) -> int:
-    from .synthetic import save_simulation, simulate
+    from .evaluation.synthetic import save_simulation, simulate
     out = Path(args.output)
     if out.exists() and not out.is_dir():
         raise InputError(f"--output '{out}' exists and is not a folder")

@@ -18,7 +18,7 @@ def _num(d, *keys):
 
 
 def format_metrics(m: dict) -> str:
-    """A few lines of text with the headline metrics of :func:`lenscal.evaluate.evaluate`."""
+    """A few lines of text with the headline metrics of :func:`lenscal.evaluation.metrics.evaluate`."""
     lines = [f"views {m.get('n_views')}, corners {m.get('n_points')}",
              f"e_d (eq. 17, distorted px): mean {_num(m, 'e_d', 'mean_px'):.4f}  rms {_num(m, 'e_d', 'rms_px'):.4f}"
              f"  max {_num(m, 'e_d', 'max_px'):.4f}",
@@ -46,7 +46,7 @@ def _split_arg(text):
 
 def _cmd_evaluate(args) -> int:
     from .calibration import load_model
-    from .evaluate import cross_validate, evaluate
+    from .evaluation import cross_validate, evaluate
     from .observations import load_observations
     obs = load_observations(args.observations, skip_empty=args.skip_empty_views)
     truth = args.truth

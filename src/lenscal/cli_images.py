@@ -236,7 +236,7 @@ def _commit_dir(tmp: Path, out: Path) -> None:
 
 def _held_out(obs, method, options, kfold):
     """k-fold cross-validation summary (dict) or None with the reason."""
-    from .evaluate import cross_validate
+    from .evaluation import cross_validate
     n = len(obs)
     kfold = 5 if kfold is None else kfold
     if kfold == 0:
@@ -262,7 +262,7 @@ def run_output_dir(args, obs, failures, calib) -> int:
     import tempfile
     from .calibration import save_model
     from .detect import image_files, view_names
-    from .evaluate import test_error
+    from .evaluation import test_error
     from .export import convert_to_opencv, write_export
     from .observations import save_observations
     from .remap import undistort_maps

@@ -15,7 +15,7 @@
   them) and its training / testing error on a fixed, seeded 3:1 split of the views, plus k-fold
   cross-validation means.
 
-Metrics of the simulations (per trial, method, level and x), all from :mod:`lenscal.evaluate`:
+Metrics of the simulations (per trial, method, level and x), all from :mod:`lenscal.evaluation.metrics`:
 NCE (eq. 18 with Weng's z^2) on the training and on the test views in its three modes —
 ``paper`` (estimated K and distortion, true 3-D points: what the paper prints for simulated data),
 ``aligned`` (the estimated ideal image mapped onto the true one by the best homography first: the
@@ -317,7 +317,7 @@ def _params_row(calib, truth_model=None, truth_K=None) -> dict:
         K = np.asarray(K, float)
         row.update({"fx": K[0, 0], "fy": K[1, 1], "cx": K[0, 2], "cy": K[1, 2]})
     if truth_model is not None:
-        from .evaluate import parameter_errors
+        from .evaluation import parameter_errors
         pe = parameter_errors(calib, truth_model, truth_K=truth_K)
         row["centre_err_px"] = pe["centre_error_norm_px"]
         for k in ("k1", "k2", "p1", "p2"):
@@ -331,7 +331,7 @@ def _params_row(calib, truth_model=None, truth_K=None) -> dict:
 
 
 def _sim_metrics(calib, train, train_truth, test, test_truth) -> tuple[dict, list]:
-    from .evaluate import _view_geometry, check_compatible, field_errors, nce, test_error
+    from .evaluation import check_compatible, field_errors, nce, test_error, view_geometry as _view_geometry
     m, errs = {}, []
 
     def geometry(cal, obs):
@@ -402,8 +402,8 @@ def _call_method(name, fn, obs, opts, timeout):
 
 
 def _run_sim_task(task) -> list[dict]:
-    from .evaluate import as_truth
-    from .synthetic import simulate
+    from .evaluation import as_truth
+    from .evaluation.synthetic import simulate
     table = _method_table()
     base = {k: task.get(k) for k in ("experiment", "level", "sigma", "trial", "seed", "vary", "grid_step")}
     try:
@@ -435,7 +435,7 @@ def _run_sim_task(task) -> list[dict]:
 
 
 def _run_table1_task(task) -> list[dict]:
-    from .evaluate import cross_validate, evaluate, split_views
+    from .evaluation import cross_validate, evaluate, split_views
     from .observations import load_observations
     table = _method_table()
     name, opts = task["method"], task["options"]

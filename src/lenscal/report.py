@@ -14,10 +14,10 @@ Sections (ids, in order; ``images`` only when images are given): ``summary``, ``
 Where the numbers come from:
 
 - residuals (distorted px) = observed corner - ``D(K [R|t] p)``, the pose of each view estimated
-  from the view itself by :func:`lenscal.evaluate.test_error` (PnP on the undistorted corners,
+  from the view itself by :func:`lenscal.evaluation.metrics.test_error` (PnP on the undistorted corners,
   then refined on the distorted reprojection error), so they are the residuals behind e_d. A model
   without K is re-projected through a per-view homography fitted to its undistorted corners.
-- metrics: :func:`lenscal.evaluate.evaluate` on the training and (if given) test observations;
+- metrics: :func:`lenscal.evaluation.metrics.evaluate` on the training and (if given) test observations;
   with a truth also the residual field against the true distortion.
 - distortion field: ``U(q) - q`` (ideal minus distorted pixel) over the whole image.
 - uncertainty: ``diagnostics["distortion_fit"]["uncertainty"]`` (hmldc) re-expressed on the
@@ -36,7 +36,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ._io import write_atomic
+from ._io import jsonable, write_atomic
 from .calibration import Calibration
 from .models import OpenCVModel, PolynomialModel
 from .errors import EstimationError, InputError, LenscalError
@@ -172,7 +172,7 @@ def _safe(fn, *args, **kw):
 
 # ============================================================================ analysis
 def _check_inputs(calib, obs, test, truth):
-    from .evaluate import as_truth, check_compatible
+    from .evaluation import as_truth, check_compatible
     if not isinstance(calib, Calibration):
         raise InputError(f"`calib` must be a lenscal.Calibration, got {type(calib).__name__}")
     check_compatible(calib, obs, "obs")
@@ -209,7 +209,7 @@ def _has_K(calib) -> bool:
 
 def _metrics(calib, obs, truth, train):
     """evaluate() when the model has K; else the pinhole-free metrics only. Errors as notes."""
-    from . import evaluate as ev
+    from . import evaluation as ev
     notes = []
     if _has_K(calib):
         m, err = _safe(ev.evaluate, calib, obs, truth=truth, train=train)
@@ -238,7 +238,7 @@ def _metrics(calib, obs, truth, train):
         if err:
             notes.append(f"field error: {_esc(err)}")
         m["parameters"], err = _safe(ev.parameter_errors, calib, truth["distortion"], truth_K=truth["K"])
-    return ev._jsonable(m), notes
+    return jsonable(m), notes
 
 
 def _residuals(calib, obs, metrics):
@@ -367,7 +367,7 @@ def _corner_effects(model, size):
 
 
 def _distortion_field(calib, size, nx, ny):
-    from .evaluate import image_grid
+    from .evaluation import image_grid
     q = image_grid(size, nx, ny)
     d = calib.undistort(q) - q
     return q, d
@@ -653,11 +653,11 @@ def _fig_map(size, q, val, title, label, shape, cmap="viridis"):
 
 
 def _fig_truth_field(calib, truth, size):
-    from .evaluate import field_error
+    from .evaluation import field_error
     nx = 33
     ny = max(5, int(round(nx * size[1] / size[0])))
     fe = field_error(calib.distortion, truth["distortion"], size, nx=nx, ny=ny)
-    from .evaluate import image_grid
+    from .evaluation import image_grid
     q = image_grid(size, nx, ny)
     r = fe["residual"]
     d = np.hypot(r[:, 0], r[:, 1])
@@ -842,7 +842,7 @@ class _Ctx:
 
 
 def _section_coverage(c):
-    from .evaluate import training_region
+    from .evaluation import training_region
     w, h = c.size
     obs = c.obs
     fig, counts = _fig_coverage(obs, c.test, c.size)
@@ -1167,7 +1167,7 @@ def make_report(calib: Calibration, obs: Observations, *, test: Observations | N
     """The HTML report of ``calib`` with its training observations ``obs``, as one string.
 
     ``test``: held-out observations (same board and image size); ``truth``: the ground truth of a
-    simulation (anything :func:`lenscal.evaluate.as_truth` takes) for the field and parameter
+    simulation (anything :func:`lenscal.evaluation.as_truth` takes) for the field and parameter
     errors; ``images``: a folder (or a list of image files) of which up to two are shown
     undistorted, views named like the files first; ``title``; ``sources``: {label: file name} listed
     under the title. Observations or truth of another board or image size -> InputError.
@@ -1245,7 +1245,7 @@ def _section_exports(c):
                               "somewhere in the image; use the lenscal model where that matters")
         conv = convs[0]
         if not conv.exact:
-            from .evaluate import image_grid
+            from .evaluation import image_grid
             nx = 81
             ny = max(5, int(round(nx * size[1] / size[0])))
             q = image_grid(size, nx, ny)
@@ -1273,7 +1273,7 @@ def _cmd_report(args) -> int:
     test = load_observations(args.test) if args.test else None
     truth = None
     if args.truth:
-        from .evaluate import as_truth
+        from .evaluation import as_truth
         truth = as_truth(str(args.truth))
     sources = {"model": args.model, "observations": args.observations, "test": args.test, "truth": args.truth,
                "images": args.images}

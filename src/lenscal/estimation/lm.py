@@ -37,8 +37,8 @@ import scipy.sparse.linalg as spla
 
 from ..errors import InputError
 
-__all__ = ["LMResult", "levenberg_marquardt", "LOSSES", "robust_loss", "solve_normal", "BlockJacobian",
-           "add_dense_rows"]
+__all__ = ["LMResult", "levenberg_marquardt", "batched_levenberg_marquardt", "LOSSES", "robust_loss",
+           "solve_normal", "BlockJacobian", "add_dense_rows"]
 
 LOSSES = ("linear", "huber", "cauchy")
 
@@ -404,3 +404,93 @@ def levenberg_marquardt(residual, x0, *, loss="linear", f_scale=1.0, loss_group=
         A = J.normal_matrix()
     return LMResult(x=x, cost=cost, success=success, status=status, message=message, nit=nit,
                     nfev=nfev, residual=r, normal_matrix=A, gradient_norm=gnorm)
+
+
+# --------------------------------------------------------------------------- many small problems
+def batched_levenberg_marquardt(evaluate, retract, state, *, max_iter=50, ftol=1e-12, xtol=1e-12, gtol=1e-10,
+                                lambda0=1e-4, xnorm=None):
+    """Many independent small least-squares problems (a batch, e.g. one pose per view) by one
+    vectorised Levenberg-Marquardt with the damping and stopping rules of
+    :func:`levenberg_marquardt`: Moré's scaled damping, Nielsen's gain-ratio update, the gradient
+    test, MINPACK's ftol (predicted decrease) and xtol tests; each problem stops on its own.
+
+    ``state``: dict of arrays with the batch on axis 0 (the parameters and anything the
+    evaluation carries, e.g. warm starts). ``evaluate(idx, sub)`` for the problems ``idx`` (k,)
+    with ``sub`` = their state: returns ``cost`` (k,) = 0.5 |r|^2, the normal matrices ``A``
+    (k, n, n), gradients ``g`` (k, n), per-problem ``failed`` (k,) flags (the residual could not be
+    evaluated) and ``aux``, a dict of arrays stored into the state of the problems whose step is
+    accepted. ``retract(sub, dx)`` -> the state after the steps ``dx`` (k, n) (the increment may
+    act on a manifold, e.g. a rotation). ``xnorm(sub)`` (k,) scales the xtol test (default |dx|
+    against 1).
+
+    Returns ``(state, success (B,), failed (B,))``: ``failed`` are the problems whose start could
+    not be evaluated (left at the start, not successful).
+    """
+    B = len(next(iter(state.values())))
+    allv = np.arange(B)
+    state = {k: np.array(v) for k, v in state.items()}
+    cost, A, g, failed, aux = evaluate(allv, state)
+    for k, v in aux.items():
+        state[k] = np.array(v)
+    success = np.zeros(B, bool)
+    active = ~failed
+    D = np.maximum(np.diagonal(A, axis1=1, axis2=2), 1e-12).copy()
+    lam = np.full(B, float(lambda0))
+    nu = np.full(B, 2.0)
+    eye = np.eye(A.shape[1])[None]
+    for _ in range(max_iter):
+        gn = np.max(np.abs(g) / np.sqrt(D), 1)
+        done = active & (gn <= gtol * np.maximum(1.0, np.sqrt(2 * cost)))
+        success |= done
+        active &= ~done
+        idx = np.flatnonzero(active)
+        if not idx.size:
+            break
+        M = A[idx] + (lam[idx, None] * D[idx])[:, :, None] * eye
+        try:
+            dx = np.linalg.solve(M, -g[idx][:, :, None])[:, :, 0]
+        except np.linalg.LinAlgError:
+            dx = np.stack([np.linalg.lstsq(m, -b, rcond=None)[0] for m, b in zip(M, g[idx])])
+        # the damped Gauss-Newton model predicts no decrease worth a step: converged
+        predicted = 0.5 * np.einsum("ki,ki->k", dx, lam[idx, None] * D[idx] * dx - g[idx])
+        flat = predicted <= ftol * cost[idx]
+        if flat.any():
+            success[idx[flat]] = True
+            active[idx[flat]] = False
+            idx, dx, predicted = idx[~flat], dx[~flat], predicted[~flat]
+            if not idx.size:
+                break
+        sub = {k: v[idx] for k, v in state.items()}
+        new = retract(sub, dx)
+        cn, An, gn_, fn, auxn = evaluate(idx, new)
+        cn = np.where(fn | ~np.isfinite(cn), np.inf, cn)
+        gain = np.where(predicted > 0, (cost[idx] - cn) / np.where(predicted > 0, predicted, 1.0), -1.0)
+        acc = np.isfinite(cn) & (cn < cost[idx]) & (gain > 0)
+        scale = xnorm(sub) if xnorm is not None else np.ones(len(idx))
+        small_step = np.linalg.norm(dx, axis=1) <= xtol * (scale + xtol)
+        small_dec = (cost[idx] - cn) <= ftol * cost[idx]
+        a = idx[acc]
+        for k, v in new.items():
+            state[k][a] = v[acc]
+        for k, v in auxn.items():
+            state[k][a] = v[acc]
+        cost[a], A[a], g[a] = cn[acc], An[acc], gn_[acc]
+        D[a] = np.maximum(D[a], np.diagonal(An[acc], axis1=1, axis2=2))
+        lam[a] *= np.maximum(1 / 30, 1 - (2 * gain[acc] - 1) ** 3)
+        nu[a] = 2.0
+        fin = a[(small_step | small_dec)[acc]]
+        success[fin] = True
+        active[fin] = False
+        rj = idx[~acc]
+        lam[rj] *= nu[rj]
+        nu[rj] *= 2
+        # no downhill step even with heavy damping: at a minimum to machine precision when the step
+        # or the gradient is negligible, else stalled (not converged)
+        heavy = rj[lam[rj] > 1e16]
+        if heavy.size:
+            gh = np.max(np.abs(g[heavy]) / np.sqrt(D[heavy]), 1)
+            ok = (small_step[~acc][lam[rj] > 1e16]) | (cost[heavy] == 0) | \
+                (gh <= 1e-6 * np.maximum(1.0, np.sqrt(2 * cost[heavy])))
+            success[heavy[ok]] = True
+            active[heavy] = False
+    return state, success, failed

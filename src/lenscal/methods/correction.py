@@ -77,7 +77,7 @@ that overshoots on its way to a genuine zero (``tests/test_correction.py``: an 8
 missing row converges 10.7 px away after reaching 12.8 px; its first step is 4 px) is stopped
 early too.
 
-``mldc`` field error (RMS px, :func:`lenscal.evaluate.field_error` against
+``mldc`` field error (RMS px, :func:`lenscal.evaluation.field_error` against
 ``sim.camera.distortion``) on ``simulate("hard", sigma, rng=seed)``, seeds 0-6, per seed:
 
 =====  ==============================================  =============================================
@@ -189,7 +189,7 @@ derivative. So the constraints cannot tell the true ideal image from a nearby wa
 not a homography, and the LM stops at a zero near its start (the distorted corners): each view
 keeps part of its distortion as a warp of its own, and the distortion fitted in MLDC step 2 from
 these pairs is biased. Measured on the paper's simulation without any noise,
-``simulate("hard", 0.0, rng=1)``: ``mldc``'s field error (:func:`lenscal.evaluate.field_error`,
+``simulate("hard", 0.0, rng=1)``: ``mldc``'s field error (:func:`lenscal.evaluation.field_error`,
 after removing the best homography) is ~2.8 px RMS, while ``hmldc`` (ideal corners constrained to
 ``H_j p``) recovers the truth to ~1e-11 px; every view's step-1 residual is ~1e-7 or below, so
 this is not a convergence failure but a non-unique zero. ``tests/test_correction.py``

@@ -24,9 +24,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from .board import Board
-from .errors import InputError
-from .estimation.pinhole import project
+from ..board import Board
+from ..errors import InputError
+from ..estimation.pinhole import project
 
 __all__ = ["render_view", "render_simulation"]
 
@@ -220,7 +220,7 @@ def render_view(board: Board, K, distortion, rvec, tvec, image_size, *, supersam
 
 
 def render_simulation(sim, split: str = "train", *, rng=None, **opts):
-    """Render every view of a :class:`~lenscal.synthetic.Simulation`.
+    """Render every view of a :class:`~lenscal.evaluation.synthetic.Simulation`.
 
     split: "train", "test" or "all" (the views in ``sim.views`` order).
     rng: seed/Generator; each view gets its own child stream (noise, lighting).
@@ -229,7 +229,7 @@ def render_simulation(sim, split: str = "train", *, rng=None, **opts):
     Returns ``(images, truth)``: a list of images and an :class:`~lenscal.Observations` holding
     the exact (noise-free) corners of the same views, named as in the simulation.
     """
-    from .observations import Observations, View
+    from ..observations import Observations, View
 
     if split not in ("train", "test", "all"):
         raise InputError(f"`split` must be 'train', 'test' or 'all', got {split!r}")

@@ -14,12 +14,12 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from ._io import dumps, read_json, write_atomic
-from .board import Board
-from .models import DistortionModel, PolynomialModel, model_from_dict
-from .errors import InputError
-from .observations import Observations, View, save_observations
-from .estimation.pinhole import project
+from .._io import dumps, read_json, write_atomic
+from ..board import Board
+from ..models import DistortionModel, PolynomialModel, model_from_dict
+from ..errors import InputError
+from ..observations import Observations, View, save_observations
+from ..estimation.pinhole import project
 
 __all__ = ["LEVELS", "SimulatedCamera", "Simulation", "simulate", "save_simulation", "load_truth",
            "truth_model", "FORMAT_TRUTH"]
