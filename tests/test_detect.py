@@ -248,7 +248,7 @@ def test_image_files_and_view_names(tmp_path):
 
 def test_prediction_matrices_match_explicit_predictions():
     """The vectorised predictor of the grid growth against the explicit formulas."""
-    from lenscal.detect import _predict
+    from lenscal.detect.lattice import _predict
     rng = np.random.default_rng(0)
     pp = rng.normal(size=(12, 12, 2))
     pp[rng.random((12, 12)) < 0.3] = np.nan

@@ -13,8 +13,8 @@ import numpy as np
 from ._checks import check_image_size
 from ._io import dumps, jsonable, read_json, write_atomic
 from .board import Board
-from .models import DistortionModel, model_from_dict
 from .errors import InputError
+from .models import DistortionModel, model_from_dict
 
 __all__ = ["Calibration", "save_model", "load_model", "FORMAT_MODEL"]
 

@@ -9,10 +9,10 @@ import sys
 import warnings
 from pathlib import Path
 
-import cv2
 
-from ._io import write_atomic
+
 from .errors import EstimationError, InputError, LenscalError
+from .images import output_image_name, write_image
 from .remap import undistort_image
 
 __all__ = ["register_cli", "run_output_dir", "OUTPUT_DIR_FILES"]
@@ -38,8 +38,8 @@ def _cmd_export(args) -> int:
 
 
 def _read_colour(path):
-    from .detect import _read_raw
-    return _read_raw(path)
+    from .images import read_raw
+    return read_raw(path)
 
 
 def _undistort_files(calib, files, out_dir, maps, *, first=None, quiet=()):
@@ -56,11 +56,7 @@ def _undistort_files(calib, files, out_dir, maps, *, first=None, quiet=()):
             if img.shape[1] != w or img.shape[0] != h:
                 raise InputError(f"image is {img.shape[1]}x{img.shape[0]}, the model is for {w}x{h}")
             und = undistort_image(img, maps)
-            ext = p.suffix.lower() if p.suffix.lower() in (".png", ".tif", ".tiff", ".jpg", ".jpeg", ".bmp") else ".png"
-            ok, buf = cv2.imencode(ext, und)
-            if not ok:
-                raise InputError(f"cannot encode the result as {ext}")
-            write_atomic(out_dir / (p.stem + ext), buf.tobytes())
+            write_image(out_dir / output_image_name(p), und)
             done += 1
         except InputError as e:
             failures[p.name] = str(e)
@@ -261,7 +257,7 @@ def run_output_dir(args, obs, failures, calib) -> int:
     import shutil
     import tempfile
     from .calibration import save_model
-    from .detect import image_files, view_names
+    from .images import image_files, view_names
     from .evaluation import test_error
     from .export import convert_to_opencv, write_export
     from .observations import save_observations

@@ -10,9 +10,9 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
+from ._checks import check_image_size
 from ._io import dumps, read_json, write_atomic
 from .board import Board
-from ._checks import check_image_size
 from .errors import InputError
 
 __all__ = ["View", "Observations", "load_observations", "save_observations", "FORMAT_OBSERVATIONS"]

@@ -37,6 +37,7 @@ from pathlib import Path
 import numpy as np
 
 from ._io import jsonable, write_atomic
+from .images import IMAGE_EXTENSIONS
 from .calibration import Calibration
 from .models import OpenCVModel, PolynomialModel
 from .errors import EstimationError, InputError, LenscalError
@@ -52,7 +53,6 @@ SECTIONS = (("summary", "Summary"), ("coverage", "Coverage of the image"), ("res
 _DPI = 80
 _MAX_SMALL_MULTIPLES = 48
 _MAX_IMAGES = 2
-_IMAGE_EXTENSIONS = (".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp", ".pgm", ".ppm", ".pnm")
 _WARN_CONVERSION_PX = 0.1
 _TRAIN_COLOUR, _TEST_COLOUR = "#1f77b4", "#ff7f0e"
 
@@ -683,7 +683,7 @@ def _image_paths(images, view_names):
             raise InputError(f"images folder '{folder}' does not exist")
         if not folder.is_dir():
             raise InputError(f"--images '{folder}' is not a folder")
-        paths = sorted(p for p in folder.iterdir() if p.is_file() and p.suffix.lower() in _IMAGE_EXTENSIONS)
+        paths = sorted(p for p in folder.iterdir() if p.is_file() and p.suffix.lower() in IMAGE_EXTENSIONS)
     else:
         try:
             paths = [Path(p) for p in images]
@@ -691,7 +691,7 @@ def _image_paths(images, view_names):
             raise InputError("`images` must be a folder or a list of image files") from None
     notes = []
     if not paths:
-        notes.append("no image files (" + ", ".join(_IMAGE_EXTENSIONS) + ") were found")
+        notes.append("no image files (" + ", ".join(IMAGE_EXTENSIONS) + ") were found")
     names = set(view_names)
     matched = [p for p in paths if p.name in names or p.stem in names or str(p) in names]
     rest = [p for p in paths if p not in matched]
@@ -715,7 +715,7 @@ def _images_section(calib, paths, notes, obs_sets):
     except ImportError as e:
         return _note(f"undistortion of images is not available in this installation ({_esc(e)})")
     try:
-        from .detect import read_image
+        from .images import read_image
     except ImportError:
         read_image = None
     for n in notes:

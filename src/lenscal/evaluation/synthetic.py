@@ -16,10 +16,10 @@ import numpy as np
 
 from .._io import dumps, read_json, write_atomic
 from ..board import Board
-from ..models import DistortionModel, PolynomialModel, model_from_dict
 from ..errors import InputError
-from ..observations import Observations, View, save_observations
 from ..estimation.pinhole import project
+from ..models import DistortionModel, PolynomialModel, model_from_dict
+from ..observations import Observations, View, save_observations
 
 __all__ = ["LEVELS", "SimulatedCamera", "Simulation", "simulate", "save_simulation", "load_truth",
            "truth_model", "FORMAT_TRUTH"]

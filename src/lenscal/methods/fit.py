@@ -16,11 +16,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..estimation.linalg import inv2x2
-from ..models import DistortionModel, PolynomialModel
 from ..errors import EstimationError, InputError
+from ..estimation.linalg import inv2x2
 from ..estimation.lm import LMResult, add_dense_rows, levenberg_marquardt, robust_loss
 from ..estimation.pinhole import apply_homography
+from ..models import DistortionModel, PolynomialModel
 
 __all__ = ["fit_closed_form", "fit_pairs", "fit_homography_constrained", "JointFit", "centre_barrier",
            "theta_uncertainty"]

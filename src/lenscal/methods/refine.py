@@ -18,11 +18,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..models import DistortionModel, PolynomialModel
-from .fit import (_ExactTransfer, _schur_theta, _valley_parameterisation, centre_terms,
-                  theta_uncertainty)
 from ..estimation.lm import BlockJacobian, add_dense_rows, levenberg_marquardt
 from ..estimation.pinhole import project_views, rodrigues, rotation_left_jacobian
+from ..models import DistortionModel, PolynomialModel
+from .fit import _ExactTransfer, _schur_theta, _valley_parameterisation, centre_terms, theta_uncertainty
 
 __all__ = ["refine_full", "FullRefinement"]
 
