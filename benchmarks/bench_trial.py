@@ -37,7 +37,7 @@ def timed(fn):
 def one_trial(level, sigma, seed, methods):
     """-> {"simulate": (wall, cpu), method: {"calib": (wall, cpu), "eval": (wall, cpu), "status"}}."""
     from lenscal.evaluation import as_truth
-    from lenscal.experiments import _call_method, _method_table, _sim_metrics
+    from lenscal.experiments.trials import _call_method, _method_table, _sim_metrics
     from lenscal.evaluation.synthetic import simulate
     table = _method_table()
     sim, w, c = timed(lambda: simulate(level, sigma, rng=seed, n_train=15, n_test=5))

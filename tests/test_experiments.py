@@ -8,6 +8,9 @@ import math
 import pytest
 
 from lenscal import experiments as X
+from lenscal.cli import experiment as XC
+from lenscal.experiments import runner as XR
+from lenscal.experiments import trials as XT
 from lenscal.errors import InputError
 
 FAST = ["hmldc", "fccm"]
@@ -62,10 +65,10 @@ def test_resolve_methods():
         X.resolve_methods("fccm", {"hmldc": {"refine": "full"}})
     with pytest.raises(InputError, match="twice"):
         X.resolve_methods("fccm,fccm")
-    assert X._parse_sets(["hmldc:refine=full", "fccm:max_iter=50"]) == {"hmldc": {"refine": "full"},
+    assert XT.parse_method_options(["hmldc:refine=full", "fccm:max_iter=50"]) == {"hmldc": {"refine": "full"},
                                                                          "fccm": {"max_iter": 50}}
     with pytest.raises(InputError, match="METHOD:KEY=VALUE"):
-        X._parse_sets(["refine=full"])
+        XT.parse_method_options(["refine=full"])
 
 
 # ------------------------------------------------------------------ the noise sweep
@@ -191,8 +194,8 @@ def test_checkpoint_and_resume(tmp_path, monkeypatch):
     # drop the last task, resume: only it is recomputed
     ck.write_text("\n".join(lines[:2]) + "\n")
     calls = []
-    real = X.run_task
-    monkeypatch.setattr(X, "run_task", lambda t: calls.append(t) or real(t))
+    real = XR.run_task
+    monkeypatch.setattr(XR, "run_task", lambda t: calls.append(t) or real(t))
     b = X.noise_experiment(["soft"], [0.0, 0.1], trials=1, methods=["fccm"], workers=0, progress=False,
                            checkpoint=ck, resume=True)
     assert len(calls) == 1 and b.meta["tasks_reused_from_checkpoint"] == 1
@@ -209,7 +212,7 @@ def test_subsample_grid_truth_consistent():
     from lenscal.evaluation.synthetic import simulate
     sim = simulate("soft", 0.0, rng=5, n_train=4, n_test=1)
     t = as_truth(sim)
-    sub, st = X._subsample_grid(sim.train, t, 9)
+    sub, st = XT._subsample_grid(sim.train, t, 9)
     assert (sub.board.rows, sub.board.cols) == (4, 5) and sub.board.spacing == pytest.approx(67.5)
     calib = hmldc(sub)
     # noise-free: the sub-board truth (moved origin) agrees with the data to numerical precision
@@ -301,35 +304,28 @@ def test_dask_scheduler_same_results(noise_run):
 def test_dask_bad_address():
     pytest.importorskip("distributed")
     with pytest.raises(InputError, match="Dask scheduler"):
-        list(X._execute_dask([{}], "tcp://127.0.0.1:9", connect_timeout="2s"))
+        list(XR._execute_dask([{}], "tcp://127.0.0.1:9", connect_timeout="2s"))
 
 
 # ------------------------------------------------------------------ CLI
 def _parser():
     ap = argparse.ArgumentParser(prog="lenscal")
     sub = ap.add_subparsers(dest="command")
-    X.register_cli(sub)
+    XC.register_cli(sub)
     return ap
 
 
 def test_register_cli_parses():
     args = _parser().parse_args(["experiment", "noise", "--output", "o", "--sigmas", "0,0.1", "--trials", "2",
                                  "--methods", "fccm", "--workers", "0", "--set", "fccm:variant=k3"])
-    assert args.run is X._cmd_noise and args.trials == 2 and args.level == "both" and args.set == ["fccm:variant=k3"]
+    assert args.run is XC._cmd_noise and args.trials == 2 and args.level == "both" and args.set == ["fccm:variant=k3"]
     args = _parser().parse_args(["experiment", "table1", "--data", "d", "--output", "o"])
-    assert args.run is X._cmd_table1 and args.kfold == 4 and args.test_fraction == 0.25
+    assert args.run is XC._cmd_table1 and args.kfold == 4 and args.test_fraction == 0.25
 
 
 @pytest.fixture
-def cli_main(monkeypatch):
+def cli_main():
     from lenscal import cli
-    sub = next(a for a in cli.build_parser()._actions if isinstance(a, argparse._SubParsersAction))
-    if "experiment" not in sub.choices:  # until cli.py registers it
-        if hasattr(cli, "_extra_commands"):
-            original = cli._extra_commands
-            monkeypatch.setattr(cli, "_extra_commands", lambda: list(original()) + [X.register_cli])
-        else:
-            monkeypatch.setattr(cli, "_EXTRA_COMMANDS", list(cli._EXTRA_COMMANDS) + [X.register_cli])
     return cli.main
 
 
@@ -389,12 +385,10 @@ def test_cli_all_failed_exit_1(cli_main, tmp_path, capsys, monkeypatch):
 
 
 def test_progress_counter(capsys):
-    p = X._Progress(3, "demo")
-    if p._bar is not None:  # tqdm installed: its own output
-        p.close()
-        return
+    from lenscal._runtime import progress
+    p = progress(3, "demo", unit="trial")
     for _ in range(3):
-        p.update()
+        p.update(1)
     p.close()
     err = capsys.readouterr().err
-    assert "demo: 3/3 trials (100%)" in err and err.count("3/3") == 1
+    assert "demo" in err and "3/3" in err and "trial" in err

@@ -22,7 +22,8 @@ from lenscal.calibration import save_model
 from lenscal.errors import InputError
 from lenscal.methods import hmldc
 from lenscal.observations import Observations, View, save_observations
-from lenscal.report import SECTIONS, make_report, register_cli, write_report
+from lenscal.cli.report import register_cli
+from lenscal.report import SECTIONS, make_report, write_report
 from lenscal.evaluation.synthetic import save_simulation, simulate
 
 pytest.importorskip("matplotlib")  # the report's figures (extra "plots"; in "test" too)
@@ -225,7 +226,7 @@ def test_uncertainty_is_on_the_models_scale(calib):
     """hmldc stores its standard deviations on the model's own scale (``scale_px``); the report
     shows them as they are, and re-expresses older files that give only ``scale_during_fit``."""
     import copy
-    from lenscal.report import _uncertainty
+    from lenscal.report.analysis import _uncertainty
     src = calib.diagnostics.get("refine", {}).get("uncertainty") or calib.diagnostics["distortion_fit"]["uncertainty"]
     assert src["scale_px"] == pytest.approx(calib.distortion.scale[0])
     u = _uncertainty(calib)
@@ -246,7 +247,7 @@ def test_uncertainty_is_on_the_models_scale(calib):
 
 
 def test_views_too_small_for_a_pose_are_left_out_of_the_metrics(calib, sim):
-    from lenscal.report import _metrics
+    from lenscal.report.analysis import _metrics
     q = np.full_like(sim.train.views[0].corners, np.nan)
     q[:3] = sim.train.views[0].corners[:3]
     obs = Observations(sim.train.image_size, BOARD, [View("few", q)] + list(sim.train.views[1:]))
@@ -323,7 +324,7 @@ def test_bad_input_is_one_clear_line(case, words, calib, sim, tmp_path):
 
 # ------------------------------------------------------------------------------ output
 def test_write_report_is_atomic(calib, sim, tmp_path, monkeypatch):
-    import lenscal.report as report
+    import lenscal.report.page as report
     out = tmp_path / "report.html"
     out.write_text("old")
     with pytest.raises(InputError):
@@ -373,13 +374,6 @@ def test_cli_command(files, tmp_path, capsys):
 
 def test_cli_bad_input_through_main(files, tmp_path, capsys, monkeypatch):
     from lenscal import cli
-    # until cli.py registers the command, add it the way cli.py adds commands of other modules
-    if hasattr(cli, "_extra_commands"):
-        regs = list(cli._extra_commands())
-        if register_cli not in regs:
-            monkeypatch.setattr(cli, "_extra_commands", lambda: regs + [register_cli])
-    elif register_cli not in cli._EXTRA_COMMANDS:
-        monkeypatch.setattr(cli, "_EXTRA_COMMANDS", list(cli._EXTRA_COMMANDS) + [register_cli])
     obs = Observations((800, 600), BOARD, [View("v", np.full((BOARD.size, 2), 5.0))])
     bad = tmp_path / "bad.json"
     save_observations(obs, bad)

@@ -1,10 +1,10 @@
-"""CLI command ``lenscal evaluate``: metrics of a model on observations, or train/test splits."""
+"""``lenscal evaluate``: metrics of a model on observations, or train/test splits."""
 from __future__ import annotations
 
 import sys
 
-from ._io import dumps, write_atomic
-from .errors import InputError
+from .._io import dumps, write_atomic
+from ..errors import InputError
 
 __all__ = ["register_cli", "format_metrics"]
 
@@ -45,9 +45,9 @@ def _split_arg(text):
 
 
 def _cmd_evaluate(args) -> int:
-    from .calibration import load_model
-    from .evaluation import cross_validate, evaluate
-    from .observations import load_observations
+    from ..calibration import load_model
+    from ..evaluation import cross_validate, evaluate
+    from ..observations import load_observations
     obs = load_observations(args.observations, skip_empty=args.skip_empty_views)
     truth = args.truth
     if args.split is not None or args.model is None:

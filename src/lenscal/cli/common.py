@@ -1,0 +1,142 @@
+"""What the commands share: the argument parser that fails in one line, option values, the fit
+options, the detection options and the detection itself, and the checks of --alpha and of an
+output folder."""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import warnings
+from pathlib import Path
+
+from ..errors import EstimationError, InputError
+
+__all__ = ["Parser", "option_value", "fit_options", "add_fit_options", "parse_board", "add_detect_options",
+           "detect_from_args", "check_alpha", "OUTPUT_DIR_FILES", "check_output_dir"]
+
+
+class Parser(argparse.ArgumentParser):
+    """An argparse parser whose errors are one line and exit code 2 (an InputError)."""
+
+    def error(self, message):
+        raise InputError(f"{message} (see `{self.prog} --help`)")
+
+
+def option_value(text):
+    """KEY=VALUE option values: JSON scalars (numbers, true/false, null) or plain strings."""
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError:
+        return text
+
+
+def fit_options(args) -> dict:
+    """The method options given on the command line (the fit option group and ``--set``)."""
+    opts = {}
+    for name in ("radial", "centre_sigma", "scale", "refine", "loss", "f_scale", "max_iter"):
+        v = getattr(args, name, None)
+        if v is not None:
+            opts[name] = v
+    if getattr(args, "no_tangential", False):
+        opts["tangential"] = False
+    if getattr(args, "prism", False):
+        opts["prism"] = True
+    if getattr(args, "fix_centre", False):
+        opts["fix_centre"] = True
+    for kv in getattr(args, "set", None) or []:
+        if "=" not in kv:
+            raise InputError(f"--set takes KEY=VALUE, got {kv!r}")
+        k, v = kv.split("=", 1)
+        opts[k.strip().replace("-", "_")] = option_value(v)
+    if opts.get("centre_sigma") == "none":
+        opts["centre_sigma"] = None
+    return opts
+
+
+def add_fit_options(p):
+    g = p.add_argument_group("model and fit options (hmldc/mldc)")
+    g.add_argument("--radial", type=int, help="radial order 0-4 (k1..k4), default 2")
+    g.add_argument("--no-tangential", action="store_true", help="drop the tangential terms p1, p2")
+    g.add_argument("--prism", action="store_true", help="add thin-prism terms s1, s2")
+    g.add_argument("--fix-centre", action="store_true", help="distortion centre fixed at the image centre")
+    g.add_argument("--centre-sigma", type=option_value, metavar="PX",
+                   help="hmldc: std of the Gaussian prior of the distortion centre about the image centre "
+                        "(principal point in the final refinement), px ('auto' = 2%% of the diagonal, "
+                        "'none' = pure ML)")
+    g.add_argument("--scale", type=option_value, metavar="PX", help="normalisation scale during the fit ('auto')")
+    g.add_argument("--refine", choices=["none", "full"],
+                   help="hmldc: 'full' = joint refinement of K, poses and distortion at the end")
+    g.add_argument("--loss", choices=["linear", "huber", "cauchy"], help="robust loss on corner residuals")
+    g.add_argument("--f-scale", type=float, metavar="PX", help="robust loss scale, px (default 1)")
+    g.add_argument("--max-iter", type=int, help="LM iteration limit")
+    g.add_argument("--set", action="append", metavar="KEY=VALUE",
+                   help="any other method option, e.g. --set variant=rational for fccm (repeatable)")
+
+
+def check_alpha(alpha) -> None:
+    """``--alpha`` (the output camera of undistorted images) must be None or in [0, 1]."""
+    if alpha is not None and not 0 <= alpha <= 1:
+        raise InputError(f"--alpha must be in [0, 1], got {alpha}")
+
+
+def parse_board(text):
+    """``COLSxROWS`` (inner corners) -> (cols, rows)."""
+    try:
+        c, r = text.lower().split("x")
+        return int(c), int(r)
+    except (ValueError, AttributeError):
+        raise InputError(f"--board must be COLSxROWS inner corners, e.g. 9x6; got {text!r}") from None
+
+
+def detect_from_args(args, *, with_failures=False):
+    """Run detection for ``lenscal detect`` / ``lenscal calibrate IMAGES``; returns Observations
+    (and the {name: reason} of the images without a board if ``with_failures``).
+    Per-image failures are printed by name; nothing usable -> InputError (exit 2)."""
+    from ..detect import detect_images
+    if not args.board:
+        raise InputError("give --board COLSxROWS (inner corners) with images")
+    cols, rows = parse_board(args.board)
+    if args.overlays:
+        Path(args.overlays).mkdir(parents=True, exist_ok=True)
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)  # empty-slice means inside the refinement
+            obs, failures = detect_images(args.images, cols, rows, spacing=args.spacing, unit=args.unit,
+                                          workers=args.workers, progress=not args.no_progress,
+                                          overlay_dir=args.overlays)
+    except EstimationError as e:
+        for name, why in getattr(e, "failures", {}).items():
+            print(f"{name}: {why}", file=sys.stderr)
+        raise InputError(str(e)) from None
+    for name, why in failures.items():
+        print(f"{name}: {why}", file=sys.stderr)
+    print(f"board found in {len(obs)} of {len(obs) + len(failures)} images", file=sys.stderr)
+    return (obs, failures) if with_failures else obs
+
+
+def add_detect_options(p, *, images_required):
+    p.add_argument("images", nargs="+" if images_required else "*", metavar="IMAGE",
+                   help="chessboard images (PNG/JPG/TIFF, grey or colour, 8/16 bit) or folders of them")
+    p.add_argument("--board", metavar="COLSxROWS", help="inner corners per row x per column, e.g. 9x6")
+    p.add_argument("--spacing", type=float, default=1.0, help="square size (default 1)")
+    p.add_argument("--unit", default="square", help="unit of --spacing, e.g. mm (default 'square')")
+    p.add_argument("--workers", type=int, default=2, help="parallel processes (default 2)")
+    p.add_argument("--overlays", metavar="DIR", help="write an image per view showing the detected corners")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+OUTPUT_DIR_FILES = ("observations.json", "model.json", "undistorted", "report.html", "opencv.yaml", "ros.yaml")
+
+
+def check_output_dir(out: Path) -> None:
+    """Fail before any work when ``out`` cannot take the results."""
+    if out.exists() and not out.is_dir():
+        raise InputError(f"--output-dir '{out}' exists and is not a folder")
+    parent = out.absolute().parent
+    if not parent.is_dir():
+        raise InputError(f"the folder of --output-dir '{out}' ('{parent}') does not exist")
+    if out.is_dir():
+        for name in OUTPUT_DIR_FILES:
+            p = out / name
+            if p.exists() and p.is_dir() != (name == "undistorted"):
+                raise InputError(f"'{p}' exists and is {'not ' if name == 'undistorted' else ''}a folder")

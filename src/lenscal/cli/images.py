@@ -1,0 +1,123 @@
+"""``lenscal detect`` (corners of images), ``lenscal undistort`` (images through a model) and
+``lenscal export`` (the model for OpenCV, ROS or as JSON)."""
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+from ..errors import InputError
+from ..images import output_image_name, read_raw, write_image
+from ..remap import undistort_image
+from .common import add_detect_options, check_alpha, detect_from_args
+
+__all__ = ["register_cli", "undistort_files"]
+
+
+def _cmd_export(args) -> int:
+    from ..calibration import load_model
+    from ..export import write_export
+    calib = load_model(args.model)
+    out = args.output or f"{Path(args.model).with_suffix('')}.{ {'opencv': 'yaml', 'ros': 'yaml', 'json': 'json'}[args.format] }"
+    options = {}
+    if args.format in ("opencv", "ros") and args.coefficients is not None:
+        options["coefficients"] = args.coefficients
+    if args.format == "ros" and args.camera_name:
+        options["camera_name"] = args.camera_name
+    if args.max_error is not None and args.format != "json":
+        options["max_error_px"] = args.max_error
+    conv = write_export(calib, args.format, out, **options)
+    if conv is not None:
+        print(f"conversion to OpenCV's model ({conv.n} coefficients): " + conv.describe(), file=sys.stderr)
+    print(f"wrote {out}", file=sys.stderr)
+    return 0
+
+
+def undistort_files(calib, files, out_dir, maps, *, first=None, quiet=()):
+    """Undistort every image of ``files`` into ``out_dir`` (atomic per file). Images that cannot be
+    read or have another size are reported by name (unless their name is in ``quiet``).
+    Returns (number written, {name: reason})."""
+    failures = {}
+    done = 0
+    w, h = calib.image_size
+    for i, p in enumerate(files):
+        p = Path(p)
+        try:
+            img = first if (i == 0 and first is not None) else read_raw(p)
+            if img.shape[1] != w or img.shape[0] != h:
+                raise InputError(f"image is {img.shape[1]}x{img.shape[0]}, the model is for {w}x{h}")
+            und = undistort_image(img, maps)
+            write_image(out_dir / output_image_name(p), und)
+            done += 1
+        except InputError as e:
+            failures[p.name] = str(e)
+            if p.name not in quiet:
+                print(f"{p.name}: not undistorted: {e}", file=sys.stderr)
+    return done, failures
+
+
+def _cmd_undistort(args) -> int:
+    from ..calibration import load_model
+    from ..remap import save_maps, undistort_maps
+    calib = load_model(args.model)
+    out_dir = Path(args.output)
+    if out_dir.exists() and not out_dir.is_dir():
+        raise InputError(f"--output '{out_dir}' exists and is not a folder")
+    check_alpha(args.alpha)
+    images = [Path(p) for p in args.images]
+    if not images:
+        raise InputError("give at least one image")
+    first = read_raw(images[0])  # fail early on an unreadable first image
+    maps = undistort_maps(calib, new_camera="keep" if args.alpha is None else float(args.alpha))
+    out_dir.mkdir(parents=True, exist_ok=True)
+    if args.save_maps:
+        save_maps(maps, args.save_maps)
+    done, failures = undistort_files(calib, images, out_dir, maps, first=first)
+    print(f"undistorted {done} of {len(images)} images into {out_dir} "
+          f"({maps.valid_fraction:.1%} of output pixels have a source)", file=sys.stderr)
+    if done == 0:
+        raise InputError(f"no image could be undistorted ({len(failures)} failed)")
+    return 0
+
+
+def _cmd_detect(args) -> int:
+    from ..observations import save_observations
+    obs = detect_from_args(args)
+    save_observations(obs, args.output)
+    print(f"wrote {args.output}", file=sys.stderr)
+    return 0
+
+
+def register_cli(sub) -> None:
+    d = sub.add_parser("detect", help="find chessboard corners in images",
+                       description="lenscal's grid detector (OpenCV's detectors as fallbacks), then its own sub-pixel refinement; consistent corner "
+                       "order across views; per-image failures reported by name without stopping the run.")
+    add_detect_options(d, images_required=True)
+    d.add_argument("--output", required=True, metavar="FILE", help="observations file to write")
+    d.set_defaults(run=_cmd_detect)
+
+    e = sub.add_parser("export", help="write the model for OpenCV, ROS or as JSON",
+                       description="OpenCV FileStorage YAML (camera_matrix, distortion_coefficients), ROS "
+                       "camera_info YAML, or lenscal.model/1 JSON. lenscal's polynomial model is not OpenCV's: "
+                       "the closest OpenCV model is fitted over the whole image and its conversion error (px, "
+                       "RMS and max) is written into the file and printed.")
+    e.add_argument("--model", required=True, metavar="FILE", help="lenscal.model/1 file")
+    e.add_argument("--format", required=True, choices=["opencv", "ros", "json"], help="output format")
+    e.add_argument("--output", metavar="FILE", help="file to write (default: next to the model)")
+    e.add_argument("--coefficients", type=int, choices=[4, 5, 8, 12],
+                   help="number of OpenCV coefficients to fit (default 5: k1 k2 p1 p2 k3)")
+    e.add_argument("--camera-name", help="ROS camera_name (default 'camera')")
+    e.add_argument("--max-error", type=float, metavar="PX",
+                   help="fail (exit 1) if the conversion error exceeds this, px")
+    e.set_defaults(run=_cmd_export)
+
+    u = sub.add_parser("undistort", help="undistort images with a model",
+                       description="Remap images to the ideal (pinhole) image of the model. The look-up tables "
+                       "are built once; every image must have the model's size.")
+    u.add_argument("images", nargs="+", metavar="IMAGE", help="PNG/JPG/TIFF images")
+    u.add_argument("--model", required=True, metavar="FILE", help="lenscal.model/1 file")
+    u.add_argument("--output", required=True, metavar="DIR", help="folder for the undistorted images")
+    u.add_argument("--alpha", type=float, metavar="A",
+                   help="output camera like getOptimalNewCameraMatrix: 0 = every output pixel valid, "
+                        "1 = every source pixel kept (default: keep the model's K)")
+    u.add_argument("--save-maps", metavar="FILE", help="also save the remap tables (.npz)")
+    u.set_defaults(run=_cmd_undistort)
