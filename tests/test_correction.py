@@ -157,7 +157,7 @@ def test_max_move_keeps_the_corners_near_the_detected_ones():
 def test_blocked_band_solve_matches_lapack():
     from scipy.linalg import lapack
 
-    from lenscal.methods.correction import _band_upper_solve_t
+    from lenscal.methods.correction_solvers import _band_upper_solve_t
     rng = np.random.default_rng(2)
     for n, kd, m in ((250, 40, 9), (240, 40, 12), (100, 5, 3), (300, 33, 40)):
         ab = np.asfortranarray(0.1 * rng.normal(size=(kd + 1, n)))
