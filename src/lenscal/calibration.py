@@ -23,11 +23,24 @@ FORMAT_MODEL = "lenscal.model/1"
 
 @dataclass(frozen=True, eq=False)
 class Calibration:
-    """Distortion + pinhole calibration of one camera.
+    """Distortion + pinhole calibration of one camera (the ``lenscal.model/1`` format).
 
-    ``distortion`` maps distorted <-> ideal pixels; ``camera_matrix`` (3x3, ideal pixels) or None;
-    ``poses`` maps training-view names to ``{"rvec": [...], "tvec": [...]}`` (board unit);
-    ``diagnostics`` is plain JSON data (costs, iterations, conditioning, per-view RMS ...).
+    Attributes
+    ----------
+    distortion : DistortionModel
+        Maps distorted <-> ideal pixels (:meth:`undistort`, :meth:`distort`).
+    image_size : tuple of int
+        ``(width, height)`` in pixels.
+    camera_matrix : ndarray (3, 3) or None
+        ``K`` of the ideal image, pixels (zero skew); None when the method gives none.
+    board : Board or None
+        The board the calibration was made with.
+    method, options : str, dict
+        The method's name and its options.
+    diagnostics : dict
+        Plain JSON data: costs, iterations, residuals per view, uncertainty, warnings.
+    poses : dict
+        Training-view name -> ``{"rvec": [3], "tvec": [3]}``, board -> camera (board unit).
     """
 
     distortion: DistortionModel
@@ -40,11 +53,37 @@ class Calibration:
     poses: dict = field(default_factory=dict)
 
     def undistort(self, q_distorted, jacobians=False):
-        """Distorted pixels (N, 2) -> ideal pixels (N, 2); NaN where the inverse did not converge."""
+        """Distorted pixels -> ideal (pinhole) pixels.
+
+        Parameters
+        ----------
+        q_distorted : array_like (N, 2)
+            Pixels of the image as taken, (0, 0) = centre of the top-left pixel.
+        jacobians : bool
+            Also return ``d q_ideal / d q`` (N, 2, 2) and ``d q_ideal / d theta`` (N, 2, P + 2).
+
+        Returns
+        -------
+        ndarray (N, 2)
+            Ideal pixels; NaN where the model's iterative direction did not converge.
+        """
         return self.distortion.undistort(q_distorted, jacobians)
 
     def distort(self, q_ideal, jacobians=False):
-        """Ideal pixels (N, 2) -> distorted pixels (N, 2); NaN where the inverse did not converge."""
+        """Ideal (pinhole) pixels -> distorted pixels, the inverse of :meth:`undistort`.
+
+        Parameters
+        ----------
+        q_ideal : array_like (N, 2)
+            Ideal pixels.
+        jacobians : bool
+            Also return the Jacobians, as :meth:`undistort`.
+
+        Returns
+        -------
+        ndarray (N, 2)
+            Distorted pixels; NaN where the model's iterative direction did not converge.
+        """
         return self.distortion.distort(q_ideal, jacobians)
 
     @property
@@ -103,10 +142,17 @@ class Calibration:
 
 
 def save_model(calib: Calibration, path) -> None:
-    """Write ``calib`` as ``lenscal.model/1`` JSON, atomically."""
+    """Write ``calib`` to ``path`` as ``lenscal.model/1`` JSON, atomically (a failure leaves any
+    existing file untouched). ``load_model(path)`` gives it back exactly."""
     write_atomic(path, dumps(calib.to_dict()))
 
 
 def load_model(path) -> Calibration:
-    """Read a ``lenscal.model/1`` file."""
+    """Read a ``lenscal.model/1`` file.
+
+    Raises
+    ------
+    InputError
+        Missing, unreadable or malformed file (the message names the file and the field).
+    """
     return Calibration.from_dict(read_json(path, "model file"), source=f"model file '{path}'")

@@ -22,7 +22,15 @@ FORMAT_OBSERVATIONS = "lenscal.observations/1"
 
 @dataclass(frozen=True, eq=False)
 class View:
-    """One image of the board: ``name`` and ``corners`` (rows*cols, 2) pixels, NaN = not detected."""
+    """One image of the board.
+
+    Attributes
+    ----------
+    name : str
+        Unique within the observations (usually the image file name).
+    corners : ndarray (rows*cols, 2)
+        Pixels, row-major board order, NaN where the corner was not detected.
+    """
 
     name: str
     corners: np.ndarray
@@ -47,7 +55,18 @@ class View:
 
 @dataclass(frozen=True, eq=False)
 class Observations:
-    """Corners of ``board`` in each of ``views``, images of ``image_size`` = (width, height) px."""
+    """Corners of ``board`` in each of ``views``.
+
+    Attributes
+    ----------
+    image_size : tuple of int
+        ``(width, height)`` of the images, pixels.
+    board : Board
+        The board; corner ``r*cols + c`` of a view is the image of board point
+        ``(c*spacing, r*spacing, 0)``.
+    views : tuple of View
+        One per image, names unique.
+    """
 
     image_size: tuple[int, int]
     board: Board
@@ -183,10 +202,28 @@ def _parse(d, *, skip_empty=False, source="observations"):
 
 
 def load_observations(path, *, skip_empty: bool = False) -> Observations:
-    """Read a ``lenscal.observations/1`` file. ``skip_empty`` drops views with no detected corner."""
+    """Read a ``lenscal.observations/1`` file (``docs/formats.md``).
+
+    Parameters
+    ----------
+    path : str or Path
+        The JSON file.
+    skip_empty : bool
+        Drop views with no detected corner (else such a view is an error).
+
+    Returns
+    -------
+    Observations
+
+    Raises
+    ------
+    InputError
+        Missing, unreadable or malformed file; the message names the file, the view and the corner.
+    """
     return _parse(read_json(path, "observations file"), skip_empty=skip_empty, source=f"observations file '{path}'")
 
 
 def save_observations(obs: Observations, path) -> None:
-    """Write ``obs`` as ``lenscal.observations/1`` JSON, atomically."""
+    """Write ``obs`` to ``path`` as ``lenscal.observations/1`` JSON, atomically (a failure leaves
+    any existing file untouched)."""
     write_atomic(path, dumps(obs.to_dict()))

@@ -223,60 +223,16 @@ def _closed_form_k1_p1(q_views, board, template: PolynomialModel, rounds=3):
 @method_entry
 def nmldc(obs: Observations, *, radial=2, tangential=True, fix_centre=False, scale="auto",
           normalise="observed", loss="linear", f_scale=1.0, max_iter=200) -> Calibration:
-    """Non-metric lens-distortion calibration (NMLDC) from straight lines, after Ahmed & Farag
-    ("Nonmetric calibration of camera lens distortion: differential methods and robust
-    estimation", IEEE TIP 14(8), 2005; the paper's ref. [24]): the board's rows and columns must be
-    straight in the undistorted image; no metric information (spacing, cross-ratios, board
-    geometry) is used for the distortion.
-
-    1. Closed form for k1 and p1 with the centre at the image centre: the collinearity of three
-       corners of a line, ``cross(c' - b', a' - b') = 0`` (a discrete zero-curvature condition:
-       our reading of their "differential" linearisation), is linearised in the coefficients and
-       solved by linear least squares over all lines of all views (3 re-linearisations).
-    2. LM over the extended set k1 k2 p1 p2 and the centre (u0, v0) (the
-       centre unless ``fix_centre``, kept inside the image by a barrier that is zero inside)
-       minimising the orthogonal distances of the undistorted corners to their own
-       total-least-squares lines (every row and column with >= 3 corners, every view), with the
-       exact Jacobian of the line fit (the lines are eliminated, variable projection style, as in
-       Devernay & Faugeras 2001, "Straight lines have to be straight"). With the default linear
-       loss the LM carries a structured secant model of the Hessian (``secant=True`` of
-       :func:`lenscal.estimation.lm.levenberg_marquardt`, NL2SOL-style), which the flat centre/tangential
-       valley needs to converge in ~5-20 iterations instead of 10-45; robust losses use the
-       plain Gauss-Newton model.
-    3. Zhang (:func:`lenscal.estimation.pinhole.calibrate_from_homographies`) on the undistorted corners for K; the
-       coefficients are then re-expressed on the focal length, as ``hmldc`` does.
-
-    **Scale degeneracy.** A plumb-line cost in pixels of the undistorted image is lowered by any
-    map that shrinks that image (a strongly positive k1 pulls the periphery in; at the fold every
-    line collapses), and, more subtly, by any map that squashes it across the lines (a centre far
-    off-centre with large p1, p2 mimics such a projective squash). Any homography of the ideal
-    image keeps lines straight, so nothing in the data pays for this shrinking. We handle it
-    explicitly by measuring every residual in the *observed* image, where the noise is:
-    ``normalise="observed"`` (default) divides the distance ``n . U(q_i) + c`` of an undistorted
-    corner to its line by ``|J_U(q_i)^T n|``, the first-order (Sampson) distance of the observed
-    corner to the preimage of the line. That cost is invariant to any affine map of the undistorted
-    image (to first order, to any homography), so shrinking or squashing cannot lower it; its
-    scale is fixed by the observed pixels. (The Jacobian is exact, the factor's included: it
-    moves with d2U/dq dtheta, in closed form for the polynomial, and with the line's normal.)
-    ``normalise="extent"`` instead divides each
-    line's residuals by that line's RMS extent along its direction in the undistorted image (times
-    the same in the observed image): invariant to isotropic scaling only; ``"none"`` is the raw
-    pixel cost. On simulate("soft", 0.1), seeds 0-2: with "none" the centre runs to an image corner
-    every time (test e_d 2.2-3.0 px), with "extent" it drifts 100-200 px (e_d 0.006-0.99 px), with
-    "observed" it stays within ~50 px (e_d 0.01-0.04 px).
-    What remains is the plumb-line method's genuine ambiguity: lines fix the ideal image only up
-    to a homography, and the centre + tangential terms approximate one, so with noise the centre
-    wanders along a flat valley (the instability the paper notes for [24]); the residual
-    distortion field stays small, but the ideal image is a slightly projective (skewed) warp that
-    a zero-skew K cannot absorb. ``fix_centre=True`` removes most of it (e_d 0.002-0.006 px on the
-    same runs), at the price of not estimating the centre.
-
-    Not public in the sources we could search (the text of Ahmed & Farag is not available here):
-    their exact closed form and their robust estimator; ``loss`` ("linear", "huber", "cauchy",
-    with ``f_scale`` px) stands in for the latter.
+    """Non-metric lens-distortion calibration (NMLDC, the paper's baseline [24], after Ahmed &
+    Farag 2005): the board's rows and columns must be straight in the undistorted image; no metric
+    information is used for the distortion. A closed form for (k1, p1), then LM over k1 k2 p1 p2
+    and the centre on the Sampson distances of the undistorted corners to their own lines
+    (exact Jacobian, NL2SOL-style secant Hessian), then Zhang on the undistorted corners. The
+    method, its scale degeneracy and how ``normalise`` handles it: ``docs/nmldc.md``.
 
     Options: ``radial`` 1-4, ``tangential`` (p1, p2), ``fix_centre``, ``scale`` (normalisation px
-    during the fit, "auto" = half-diagonal), ``normalise``, ``loss``, ``f_scale``, ``max_iter``.
+    during the fit, "auto" = half-diagonal), ``normalise`` ("observed", "extent", "none"),
+    ``loss`` ("linear", "huber", "cauchy") with ``f_scale`` px, ``max_iter``.
     """
     t0 = time.perf_counter()
     if isinstance(radial, bool) or not isinstance(radial, (int, np.integer)) or not 1 <= radial <= 4:

@@ -46,9 +46,34 @@ def check_method_options(name, fn, options) -> None:
 
 
 def calibrate(obs: Observations, method: str = "hmldc", **options) -> Calibration:
-    """Calibrate ``obs`` with ``method`` (a name of :data:`METHODS`) and its ``options``; unknown
-    method or option -> InputError. BLAS runs single-threaded during the calibration (see
-    :mod:`lenscal._runtime`)."""
+    """Calibrate a camera: the lens distortion first, then the pinhole model.
+
+    Parameters
+    ----------
+    obs : Observations
+        Corners of the board in every view (pixels, NaN = not detected).
+    method : str
+        A name of :data:`METHODS`: ``"hmldc"`` (default), ``"mldc"``, ``"fccm"``, ``"nmldc"``.
+    **options
+        The method's options (see each method's docstring), e.g. ``radial=3`` for hmldc.
+
+    Returns
+    -------
+    Calibration
+        The distortion model, ``K``, the training poses and the fit's diagnostics.
+
+    Raises
+    ------
+    InputError
+        Unknown method or option, bad option value, observations of the wrong type.
+    InsufficientDataError
+        Too few views or corners (fewer than 3 views with 6+ corners each).
+    EstimationError
+        The estimation failed (degenerate geometry, no convergence where required).
+
+    BLAS runs single-threaded during the calibration (many small products; see
+    :mod:`lenscal._runtime`).
+    """
     name, fn = resolve_method(method)
     if isinstance(method, str):
         check_method_options(name, fn, options)
