@@ -20,10 +20,11 @@ import numpy as np
 
 from ..estimation.lm import BlockJacobian, add_dense_rows, levenberg_marquardt
 from ..estimation.pinhole import project_views, rodrigues, rotation_left_jacobian
-from ..models import DistortionModel, PolynomialModel
+from ..errors import EstimationError
+from ..models import DistortionModel
 from .fit import _ExactTransfer, _schur_theta, _valley_parameterisation, centre_terms, theta_uncertainty
 
-__all__ = ["refine_full", "FullRefinement"]
+__all__ = ["refine_full", "FullRefinement", "view_blocks", "ViewBlocks"]
 
 
 @dataclass(frozen=True)
@@ -250,7 +251,7 @@ def refine_full(q_views, p_board, model: DistortionModel, K, rvecs, tvecs, *, im
     ``shrink_on_reject``): 14-21 % fewer trial steps on the soft lens (seeds 0-9, sigma 0.1-1),
     none saved or lost on the hard one.
     """
-    if not isinstance(model, PolynomialModel):  # the first-order transfer needs the closed-form undistortion
+    if model.closed_form != "undistort":  # the first-order transfer needs the closed-form undistortion
         exact = True
     p_board = np.asarray(p_board, float)
     masks = [np.all(np.isfinite(q), 1) for q in q_views]
@@ -350,3 +351,49 @@ def refine_full(q_views, p_board, model: DistortionModel, K, rvecs, tvecs, *, im
     names = ["fx", "fy", "cx", "cy"] + [model.theta_names[i] for i in free]
     diag["uncertainty"] = theta_uncertainty(S, names, sigma2)
     return FullRefinement(model.with_theta(theta), Kx, poses[:, :3].copy(), poses[:, 3:].copy(), diag)
+
+
+@dataclass(frozen=True)
+class ViewBlocks:
+    """Per-view normal equations of the distorted-image residual with every view's pose eliminated
+    (:func:`view_blocks`), over the global parameters ``names`` = fx, fy, cx, cy, then the model's
+    theta. For a change ``d`` of the global parameters, view ``j``'s residual energy after its
+    own best pose step is, to second order, ``e[j] + 2 d.b[j] + d.S[j].d`` (px^2)."""
+
+    names: list
+    e: np.ndarray      # (V,) residual energy at the point, after the view's Gauss-Newton pose step
+    b: np.ndarray      # (V, ng) reduced gradients G_j^T P_j r_j
+    S: np.ndarray      # (V, ng, ng) reduced normal matrices G_j^T P_j G_j
+    n: np.ndarray      # (V,) corners per view
+
+
+def view_blocks(q_views, p_board, model: DistortionModel, K, rvecs, tvecs) -> ViewBlocks:
+    """The :class:`ViewBlocks` of ``model`` (closed form in the undistort direction; first-order
+    transfer, as the refinement) at K and the poses (rvecs, tvecs (V, 3)), for every parameter of
+    ``model`` (centre included): what a cross-validation or a nested model comparison needs
+    without refitting. One Jacobian, one batched product, a 6x6 solve per view."""
+    p_board = np.asarray(p_board, float)
+    masks = [np.all(np.isfinite(q), 1) for q in q_views]
+    prob = _PaddedProblem(q_views, p_board, masks, model.centre)
+    K = np.asarray(K, float)
+    rvecs, tvecs = np.asarray(rvecs, float), np.asarray(tvecs, float)
+    tr = prob.transfer(model)
+    if tr is None:
+        raise EstimationError("the distortion model cannot be evaluated at every corner")
+    st = prob.project(K, rvecs, tvecs, tr)
+    P = len(model.theta)
+    jac = prob.jacobian(K, rvecs, model, np.eye(P), tr, st, None)
+    V, n = prob.V, prob.n
+    ng = 4 + P
+    H = jac.H.reshape(V, ng + 6, 2 * n)
+    r = st["r"].reshape(V, 2 * n)
+    B = H @ H.transpose(0, 2, 1)
+    g = (H @ r[:, :, None])[..., 0]
+    Agl, All = B[:, :ng, ng:], B[:, ng:, ng:]
+    rhs = np.concatenate([Agl.transpose(0, 2, 1), g[:, ng:, None]], axis=2)
+    X = np.linalg.solve(All, rhs)
+    S = B[:, :ng, :ng] - Agl @ X[:, :, :ng]
+    b = g[:, :ng] - (Agl @ X[:, :, ng:])[..., 0]
+    e = np.einsum("vi,vi->v", r, r) - np.einsum("vi,vi->v", g[:, ng:], X[:, :, ng])
+    names = ["fx", "fy", "cx", "cy"] + list(model.theta_names)
+    return ViewBlocks(names, e, b, S, np.array([int(m.sum()) for m in masks]))

@@ -8,6 +8,7 @@ Registered families (:data:`MODELS`):
 
 - ``polynomial`` (:class:`PolynomialModel`): the paper's model, closed form distorted -> ideal.
 - ``opencv`` (:class:`OpenCVModel`): OpenCV's model, closed form ideal -> distorted.
+- ``kannala_brandt`` (:class:`KannalaBrandtModel`): ``cv2.fisheye``'s model, closed form ideal -> distorted.
 
 Adding a family (the recipe):
 
@@ -29,13 +30,14 @@ from __future__ import annotations
 
 from ..errors import InputError
 from .base import DistortionModel, InverseResult, invert
+from .kannala_brandt import KannalaBrandtModel
 from .opencv import OpenCVModel
 from .polynomial import PolynomialModel
 
-__all__ = ["DistortionModel", "PolynomialModel", "OpenCVModel", "MODELS", "make_model", "model_from_dict",
+__all__ = ["DistortionModel", "PolynomialModel", "OpenCVModel", "KannalaBrandtModel", "MODELS", "make_model", "model_from_dict",
            "invert", "InverseResult"]
 
-MODELS: dict[str, type[DistortionModel]] = {m.name: m for m in (PolynomialModel, OpenCVModel)}
+MODELS: dict[str, type[DistortionModel]] = {m.name: m for m in (PolynomialModel, OpenCVModel, KannalaBrandtModel)}
 
 
 def make_model(name: str, *, centre, scale, coeffs=None, **config) -> DistortionModel:
