@@ -11,8 +11,9 @@ from lenscal.models import (MODELS, DistortionModel, InverseResult, OpenCVModel,
 
 # ---------------------------------------------------------------------------- configurations
 # The paper's "hard" lens on scale 750 (simulation, section 5.2), 640x480 image, centre (305, 257).
-POLY_COEFFS = {"k1": -0.3, "k2": -0.045, "k3": -0.01, "k4": -0.002, "p1": -0.005, "p2": -0.00025,
-               "s1": 0.001, "s2": 0.001}
+# k5, k6 small higher-order terms of the same sign.
+POLY_COEFFS = {"k1": -0.3, "k2": -0.045, "k3": -0.01, "k4": -0.002, "k5": -0.0004, "k6": -0.0001,
+               "p1": -0.005, "p2": -0.00025, "s1": 0.001, "s2": 0.001}
 # OpenCV's calibrateCamera result on opencv-stereo-left (../shared/data), 640x480.
 CV_K = np.array([[532.8269254204805, 0.0, 342.48713656206417],
                  [0.0, 532.9457148226584, 233.85621483667413], [0.0, 0.0, 1.0]])
@@ -27,7 +28,8 @@ CV_DIST = {
 }
 
 POLY_CONFIGS = [dict(radial=r, tangential=t, prism=p) for r in (1, 2, 3, 4)
-                for t, p in ((False, False), (True, False), (True, True), (False, True))]
+                for t, p in ((False, False), (True, False), (True, True), (False, True))] + [
+    dict(radial=r, tangential=t, prism=t) for r in (5, 6) for t in (False, True)]
 OPENCV_CONFIGS = [dict(n=n) for n in (4, 5, 8, 12)]
 CONFIGS = {"polynomial": POLY_CONFIGS, "opencv": OPENCV_CONFIGS}
 IMAGE = {"polynomial": (640, 480), "opencv": (640, 480)}
@@ -119,10 +121,10 @@ def test_make_model_unknown_name_or_option():
 
 
 @pytest.mark.parametrize("name, config, match", [
-    ("polynomial", dict(radial=5), "`radial` must be an integer 0..4, got 5"),
-    ("polynomial", dict(radial=-1), "`radial` must be an integer 0..4"),
-    ("polynomial", dict(radial=2.0), "`radial` must be an integer 0..4"),
-    ("polynomial", dict(radial=True), "`radial` must be an integer 0..4"),
+    ("polynomial", dict(radial=7), "`radial` must be an integer 0..6, got 7"),
+    ("polynomial", dict(radial=-1), "`radial` must be an integer 0..6"),
+    ("polynomial", dict(radial=2.0), "`radial` must be an integer 0..6"),
+    ("polynomial", dict(radial=True), "`radial` must be an integer 0..6"),
     ("polynomial", dict(tangential=1), "`tangential` must be true or false, got 1"),
     ("polynomial", dict(prism="yes"), "`prism` must be true or false"),
     ("opencv", dict(n=6), "`n` of the opencv model must be 4, 5, 8 or 12, got 6"),
@@ -422,11 +424,12 @@ def test_rescaled_is_the_same_pixel_map(config, new_scale):
 
 
 def test_rescaled_coefficient_powers():
-    m = PolynomialModel([0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8], centre=(0, 0), scale=100.0,
-                        radial=4, tangential=True, prism=True)
+    m = PolynomialModel([0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 1.0], centre=(0, 0), scale=100.0,
+                        radial=6, tangential=True, prism=True)
     f = 2.0
     np.testing.assert_allclose(m.rescaled(200.0).coeffs,
-                               [0.1 * f ** 2, 0.2 * f ** 4, 0.3 * f ** 6, 0.4 * f ** 8, 0.5 * f, 0.6 * f, 0.7 * f, 0.8 * f])
+                               [0.1 * f ** 2, 0.2 * f ** 4, 0.3 * f ** 6, 0.4 * f ** 8, 0.5 * f ** 10, 0.6 * f ** 12,
+                                0.7 * f, 0.8 * f, 0.9 * f, 1.0 * f])
 
 
 def test_rescaled_needs_isotropic_scale():

@@ -167,7 +167,7 @@ def _cmd_simulate(args) -> int:
 
 def _add_fit_options(p):
     g = p.add_argument_group("model and fit options (hmldc/mldc)")
-    g.add_argument("--radial", type=int, help="radial order 0-4 (k1..k4), default 2")
+    g.add_argument("--radial", type=int, help="radial order 0-6 (k1..k6), default 2")
     g.add_argument("--no-tangential", action="store_true", help="drop the tangential terms p1, p2")
     g.add_argument("--prism", action="store_true", help="add thin-prism terms s1, s2")
     g.add_argument("--fix-centre", action="store_true", help="distortion centre fixed at the image centre")

@@ -185,7 +185,7 @@ def hmldc(obs: Observations, *, model="polynomial", radial=2, tangential=True, p
     noise tried (see the README), and the homography stage before it would only be a start: the
     refinement reaches the same optimum from the closed form (equal or lower cost, tested).
 
-    Options: ``radial`` 0-4, ``tangential``, ``prism``, ``fix_centre``, ``centre_sigma``, ``scale``
+    Options: ``radial`` 0-6, ``tangential``, ``prism``, ``fix_centre``, ``centre_sigma``, ``scale``
     (normalisation px during the fit, "auto" = half-diagonal; the result is re-expressed on the
     focal length), ``refine`` "full" (default) or "none", robust ``loss`` ("linear", "huber", "cauchy") with
     ``f_scale`` px, ``max_iter``.

@@ -1,12 +1,12 @@
 """The paper's polynomial model (NLPD, eqs. 2 and 13), closed form distorted -> undistorted:
-``q_p = q_d - S * delta(x)``, ``x = (q_d - c)/S``, with radial ``k1..k4`` (``x * sum k_i r^2i``),
+``q_p = q_d - S * delta(x)``, ``x = (q_d - c)/S``, with radial ``k1..k6`` (``x * sum k_i r^2i``),
 tangential ``p1 (3x^2+y^2, 2xy) + p2 (2xy, x^2+3y^2)`` and thin prism ``s1 (r^2, 0) + s2 (0, r^2)``.
 """
 from __future__ import annotations
 
 import numpy as np
 
-from .._checks import check_flag, check_points
+from .._checks import check_flag, check_int, check_points
 from ..errors import InputError
 from ..estimation.linalg import least_squares, stack2x2
 from .base import DistortionModel
@@ -17,7 +17,7 @@ __all__ = ["PolynomialModel"]
 class PolynomialModel(DistortionModel):
     """The paper's polynomial model (eq. 2/13), closed form distorted -> undistorted.
 
-    Options: ``radial`` 0-4 (k1..k4), ``tangential`` (p1, p2), ``prism`` (s1, s2).
+    Options: ``radial`` 0-6 (k1..k6), ``tangential`` (p1, p2), ``prism`` (s1, s2).
     """
 
     name = "polynomial"
@@ -25,9 +25,7 @@ class PolynomialModel(DistortionModel):
 
     @classmethod
     def _check_config(cls, radial=2, tangential=True, prism=False):
-        if isinstance(radial, bool) or not isinstance(radial, (int, np.integer)) or not 0 <= radial <= 4:
-            raise InputError(f"model option `radial` must be an integer 0..4, got {radial!r}")
-        return {"radial": int(radial), "tangential": check_flag(tangential, "model option `tangential`"),
+        return {"radial": check_int(radial, "model option `radial`", 0, 6), "tangential": check_flag(tangential, "model option `tangential`"),
                 "prism": check_flag(prism, "model option `prism`")}
 
     @property
