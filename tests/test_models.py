@@ -10,7 +10,7 @@ from lenscal.models import (MODELS, DistortionModel, InverseResult, OpenCVModel,
                             make_model, model_from_dict)
 
 # ---------------------------------------------------------------------------- configurations
-# The paper's "hard" lens on scale 750 (simulation, section 5.2), 640x480 image, centre (305, 257).
+# The paper's "hard" lens on scale 750 (simulation, section 5.2), 640x480 image, centre (305, 257);
 # k5, k6 small higher-order terms of the same sign.
 POLY_COEFFS = {"k1": -0.3, "k2": -0.045, "k3": -0.01, "k4": -0.002, "k5": -0.0004, "k6": -0.0001,
                "p1": -0.005, "p2": -0.00025, "s1": 0.001, "s2": 0.001}
@@ -26,20 +26,29 @@ CV_DIST = {
     12: [-0.28088116148372966, 0.025172448309350542, 0.0012165704206999598, -0.00013548579033167719,
          0.16344742989549432, 0.01, -0.002, 0.0005, 1e-3, -5e-4, 8e-4, -2e-4],
 }
+# A strong wide-angle lens in the rational model's undistort direction on scale 400 (the
+# half-diagonal of 640x480): the corner is pushed out by ~30% (division-like, b1 = -0.25).
+RATIONAL_COEFFS = {"a1": 0.05, "a2": -0.01, "a3": 0.002, "b1": -0.25, "b2": 0.02, "b3": -0.003,
+                   "p1": -0.002, "p2": 0.001, "s1": 0.0008, "s2": -0.0005}
 
 POLY_CONFIGS = [dict(radial=r, tangential=t, prism=p) for r in (1, 2, 3, 4)
                 for t, p in ((False, False), (True, False), (True, True), (False, True))] + [
     dict(radial=r, tangential=t, prism=t) for r in (5, 6) for t in (False, True)]
 OPENCV_CONFIGS = [dict(n=n) for n in (4, 5, 8, 12)]
-CONFIGS = {"polynomial": POLY_CONFIGS, "opencv": OPENCV_CONFIGS}
-IMAGE = {"polynomial": (640, 480), "opencv": (640, 480)}
+RATIONAL_CONFIGS = [dict(num=0, den=1, tangential=False, prism=False), dict(num=1, den=2, tangential=True, prism=False),
+                    dict(num=2, den=2, tangential=True, prism=True), dict(num=3, den=3, tangential=True, prism=True),
+                    dict(num=0, den=3, tangential=False, prism=True), dict(num=2, den=0, tangential=True, prism=False)]
+CONFIGS = {"polynomial": POLY_CONFIGS, "opencv": OPENCV_CONFIGS, "rational": RATIONAL_CONFIGS}
+IMAGE = {"polynomial": (640, 480), "opencv": (640, 480), "rational": (640, 480)}
+REALISTIC = {"polynomial": ((305.0, 257.0), 750.0, POLY_COEFFS), "rational": ((318.5, 241.7), 400.0, RATIONAL_COEFFS)}
 
 
 def realistic(name, config) -> DistortionModel:
     """A model of the registry with realistic coefficients for ``config``."""
-    if name == "polynomial":
-        probe = make_model(name, centre=(305.0, 257.0), scale=750.0, **config)
-        return probe.with_coeffs([POLY_COEFFS[k] for k in probe.param_names])
+    if name in REALISTIC:
+        centre, scale, coeffs = REALISTIC[name]
+        probe = make_model(name, centre=centre, scale=scale, **config)
+        return probe.with_coeffs([coeffs[k] for k in probe.param_names])
     if name == "opencv":
         return make_model(name, centre=CV_K[:2, 2], scale=(CV_K[0, 0], CV_K[1, 1]),
                           coeffs=CV_DIST[config["n"]], **config)
@@ -100,7 +109,7 @@ def assert_jac_close(J, Jn, rtol, atol):
 
 # ---------------------------------------------------------------------------- registry
 def test_registry_contents():
-    assert set(MODELS) >= {"polynomial", "opencv"}
+    assert set(MODELS) >= {"polynomial", "opencv", "rational"}
     for name, cls in MODELS.items():
         assert cls.name == name
         assert issubclass(cls, DistortionModel)
@@ -110,8 +119,8 @@ def test_registry_contents():
 
 
 def test_make_model_unknown_name_or_option():
-    with pytest.raises(InputError, match="unknown distortion model 'fisheye'; known: polynomial, opencv"):
-        make_model("fisheye", centre=(0, 0), scale=1)
+    with pytest.raises(InputError, match="unknown distortion model 'brown'; known: polynomial, opencv, rational"):
+        make_model("brown", centre=(0, 0), scale=1)
     with pytest.raises(InputError, match="unknown distortion model"):
         make_model(["polynomial"], centre=(0, 0), scale=1)
     with pytest.raises(InputError, match="bad option for the polynomial model.*'order'"):

@@ -8,6 +8,8 @@ Registered families (:data:`MODELS`):
 
 - ``polynomial`` (:class:`PolynomialModel`): the paper's model, closed form distorted -> ideal.
 - ``opencv`` (:class:`OpenCVModel`): OpenCV's model, closed form ideal -> distorted.
+- ``rational`` (:class:`RationalModel`): ``x N(r^2)/D(r^2)`` (division model included) plus the
+  paper's tangential/prism terms, closed form distorted -> ideal.
 
 Adding a family (the recipe):
 
@@ -21,7 +23,9 @@ Adding a family (the recipe):
    least-squares fit of its linearisation about zero (e.g. a rational model, linear after
    multiplying out its denominator).
 3. For the fast first-order refinement, :meth:`DistortionModel.forward_xy` (component-major) has
-   a generic implementation; override it when a vectorised one pays.
+   a generic implementation; override it when a vectorised one pays (or subclass
+   :class:`lenscal.models._component.ComponentMajorModel` and write the map once, component-major,
+   in ``_parts_xy``: ``forward``, ``forward_dq``, ``forward_xy`` and ``_g`` come from it).
 4. Add the class to :data:`MODELS` below. The contract tests (``tests/test_models.py``) run over
    the registry: identity, round trips, Jacobians against finite differences, serialisation.
 """
@@ -31,11 +35,12 @@ from ..errors import InputError
 from .base import DistortionModel, InverseResult, invert
 from .opencv import OpenCVModel
 from .polynomial import PolynomialModel
+from .rational import RationalModel
 
-__all__ = ["DistortionModel", "PolynomialModel", "OpenCVModel", "MODELS", "make_model", "model_from_dict",
-           "invert", "InverseResult"]
+__all__ = ["DistortionModel", "PolynomialModel", "OpenCVModel", "RationalModel", "MODELS",
+           "make_model", "model_from_dict", "invert", "InverseResult"]
 
-MODELS: dict[str, type[DistortionModel]] = {m.name: m for m in (PolynomialModel, OpenCVModel)}
+MODELS: dict[str, type[DistortionModel]] = {m.name: m for m in (PolynomialModel, OpenCVModel, RationalModel)}
 
 
 def make_model(name: str, *, centre, scale, coeffs=None, **config) -> DistortionModel:
