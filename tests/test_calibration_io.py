@@ -145,7 +145,7 @@ BAD = [
     ("K-text", _mut(camera_matrix=[["750", "0", "320"]] * 3), "`camera_matrix` must be 3x3 finite numbers"),
     ("K-null-entry", _mut(camera_matrix=[[750, 0, None], [0, 750, 240], [0, 0, 1]]),
      "`camera_matrix` must be 3x3 finite numbers"),
-    ("distortion-unknown", None, "unknown distortion model 'fisheye'"),
+    ("distortion-unknown", None, "unknown distortion model 'brown'"),
     ("distortion-not-object", _mut(distortion="polynomial"), "distortion model must be an object"),
     ("board-bad", _mut(board={"rows": 1, "cols": 5}), "board `rows` must be an integer >= 2"),
     ("method-not-string", _mut(method=3), "`method` must be a string, got 3"),
@@ -159,7 +159,7 @@ BAD = [
 def test_malformed_model(tmp_path, label, mutate, match):
     d = poly_calibration().to_dict()
     if mutate is None:
-        d["distortion"]["name"] = "fisheye"
+        d["distortion"]["name"] = "brown"
     else:
         mutate(d)
     with pytest.raises(InputError, match=match):

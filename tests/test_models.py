@@ -30,6 +30,14 @@ CV_DIST = {
 # half-diagonal of 640x480): the corner is pushed out by ~30% (division-like, b1 = -0.25).
 RATIONAL_COEFFS = {"a1": 0.05, "a2": -0.01, "a3": 0.002, "b1": -0.25, "b2": 0.02, "b3": -0.003,
                    "p1": -0.002, "p2": 0.001, "s1": 0.0008, "s2": -0.0005}
+# A ~125-degree (diagonal) fisheye: focal 350 px on scale 400 (m = S/f), inverse-KB angle
+# polynomial Theta(t) = t (1 - 0.045 t^2 + 0.005 t^4 - 0.0006 t^6 + 5e-5 t^8), t = rho_d / f,
+# i.e. k_i = c_i m^2i on the model's scale.
+FISHEYE_F, FISHEYE_S = 350.0, 400.0
+FISHEYE_M = FISHEYE_S / FISHEYE_F
+FISHEYE_C = (-0.045, 0.005, -0.0006, 0.00005)
+FISHEYE_COEFFS = dict({"m": FISHEYE_M, "p1": -0.002, "p2": 0.001},
+                      **{f"k{i + 1}": c * FISHEYE_M ** (2 * i + 2) for i, c in enumerate(FISHEYE_C)})
 
 POLY_CONFIGS = [dict(radial=r, tangential=t, prism=p) for r in (1, 2, 3, 4)
                 for t, p in ((False, False), (True, False), (True, True), (False, True))] + [
@@ -38,9 +46,13 @@ OPENCV_CONFIGS = [dict(n=n) for n in (4, 5, 8, 12)]
 RATIONAL_CONFIGS = [dict(num=0, den=1, tangential=False, prism=False), dict(num=1, den=2, tangential=True, prism=False),
                     dict(num=2, den=2, tangential=True, prism=True), dict(num=3, den=3, tangential=True, prism=True),
                     dict(num=0, den=3, tangential=False, prism=True), dict(num=2, den=0, tangential=True, prism=False)]
-CONFIGS = {"polynomial": POLY_CONFIGS, "opencv": OPENCV_CONFIGS, "rational": RATIONAL_CONFIGS}
-IMAGE = {"polynomial": (640, 480), "opencv": (640, 480), "rational": (640, 480)}
-REALISTIC = {"polynomial": ((305.0, 257.0), 750.0, POLY_COEFFS), "rational": ((318.5, 241.7), 400.0, RATIONAL_COEFFS)}
+FISHEYE_CONFIGS = [dict(radial=r, tangential=t) for r, t in ((0, False), (2, False), (3, False), (4, False),
+                                                             (2, True), (4, True))]
+CONFIGS = {"polynomial": POLY_CONFIGS, "opencv": OPENCV_CONFIGS, "rational": RATIONAL_CONFIGS,
+           "fisheye": FISHEYE_CONFIGS}
+IMAGE = {"polynomial": (640, 480), "opencv": (640, 480), "rational": (640, 480), "fisheye": (640, 480)}
+REALISTIC = {"polynomial": ((305.0, 257.0), 750.0, POLY_COEFFS), "rational": ((318.5, 241.7), 400.0, RATIONAL_COEFFS),
+             "fisheye": ((322.4, 236.9), FISHEYE_S, FISHEYE_COEFFS)}
 
 
 def realistic(name, config) -> DistortionModel:
@@ -109,7 +121,7 @@ def assert_jac_close(J, Jn, rtol, atol):
 
 # ---------------------------------------------------------------------------- registry
 def test_registry_contents():
-    assert set(MODELS) >= {"polynomial", "opencv", "rational"}
+    assert set(MODELS) >= {"polynomial", "opencv", "rational", "fisheye"}
     for name, cls in MODELS.items():
         assert cls.name == name
         assert issubclass(cls, DistortionModel)
@@ -119,7 +131,8 @@ def test_registry_contents():
 
 
 def test_make_model_unknown_name_or_option():
-    with pytest.raises(InputError, match="unknown distortion model 'brown'; known: polynomial, opencv, rational"):
+    with pytest.raises(InputError, match="unknown distortion model 'brown'; known: polynomial, opencv, rational, "
+                                         "fisheye"):
         make_model("brown", centre=(0, 0), scale=1)
     with pytest.raises(InputError, match="unknown distortion model"):
         make_model(["polynomial"], centre=(0, 0), scale=1)
@@ -186,7 +199,7 @@ def test_inverse_info_reports_success(model):
     info = model.undistort_info(q) if model.closed_form == "distort" else model.distort_info(q)
     assert isinstance(info, InverseResult)
     assert info.success and info.converged.all()
-    assert 0 < info.iterations <= 60
+    assert 0 <= info.iterations <= 60  # 0: a family's own start can be exact (fisheye, radial 0)
     assert info.max_error < 1e-10
     closed = model.distort_info(q) if model.closed_form == "distort" else model.undistort_info(q)
     assert closed.success and closed.iterations == 0

@@ -10,6 +10,8 @@ Registered families (:data:`MODELS`):
 - ``opencv`` (:class:`OpenCVModel`): OpenCV's model, closed form ideal -> distorted.
 - ``rational`` (:class:`RationalModel`): ``x N(r^2)/D(r^2)`` (division model included) plus the
   paper's tangential/prism terms, closed form distorted -> ideal.
+- ``fisheye`` (:class:`FisheyeModel`): inverse Kannala-Brandt, ``x/r tan(m theta(r))/m`` with an
+  angle polynomial ``theta(r)`` and ``m = S/f``, closed form distorted -> ideal; beyond ~100 degrees.
 
 Adding a family (the recipe):
 
@@ -33,14 +35,16 @@ from __future__ import annotations
 
 from ..errors import InputError
 from .base import DistortionModel, InverseResult, invert
+from .fisheye import FisheyeModel
 from .opencv import OpenCVModel
 from .polynomial import PolynomialModel
 from .rational import RationalModel
 
-__all__ = ["DistortionModel", "PolynomialModel", "OpenCVModel", "RationalModel", "MODELS",
+__all__ = ["DistortionModel", "PolynomialModel", "OpenCVModel", "RationalModel", "FisheyeModel", "MODELS",
            "make_model", "model_from_dict", "invert", "InverseResult"]
 
-MODELS: dict[str, type[DistortionModel]] = {m.name: m for m in (PolynomialModel, OpenCVModel, RationalModel)}
+MODELS: dict[str, type[DistortionModel]] = {m.name: m for m in (PolynomialModel, OpenCVModel, RationalModel,
+                                                                 FisheyeModel)}
 
 
 def make_model(name: str, *, centre, scale, coeffs=None, **config) -> DistortionModel:
