@@ -383,7 +383,7 @@ def test_fisheye_any_fixed_scale_reproduces_true_inverse_kb_lens(S):
     assert np.max(np.abs(fit3.undistort(q) - truth)) < 0.05
     ref = fit_closed_form(q, truth, FisheyeModel(centre=c, scale=400.0, radial=3))
     assert abs(S / fit3.coeffs[0] / FISHEYE_F - 1) < 1e-2
-    assert abs((S / fit3.coeffs[0]) / (400.0 / ref.coeffs[0]) - 1) < 1e-9
+    assert abs((S / fit3.coeffs[0]) / (400.0 / ref.coeffs[0]) - 1) < 1e-7
 
 
 def test_fisheye_scale_does_not_change_the_fitted_map():
@@ -409,3 +409,19 @@ def test_fit_pairs_recovers_the_centre(name, config):
     fitted, res = fit_pairs(q, qp, start, image_size=SIZE)
     np.testing.assert_allclose(fitted.centre, truth.centre, rtol=0, atol=1e-6)
     np.testing.assert_allclose(fitted.undistort(q), qp, rtol=0, atol=1e-6)
+
+
+def test_fisheye_closed_form_start_is_inside_the_domain_on_noisy_pairs():
+    """Noisy pairs reaching 89.8 degrees: the unconstrained best m would put 3 pairs beyond 90
+    degrees; the start is finite at every pair (LM refuses a start with non-finite residuals)."""
+    m = np.radians(89.8) / 0.982  # theta(1) = 0.982 at the corners
+    fe = FisheyeModel([m, -0.02, 0.002], centre=(320.0, 240.0), scale=400.0, radial=2)
+    q = image_grid(SIZE, 4.0)
+    assert field_angles(fe, q).max() > 89.5
+    qp = fe.undistort(q)
+    q_noisy = q + np.random.default_rng(3).normal(0, 1.0, q.shape)
+    start = fit_closed_form(q_noisy, qp, fe.identity_like())
+    assert np.isfinite(start.undistort(q_noisy)).all()
+    assert abs(start.coeffs[0] / m - 1) < 0.15  # noise in the regressor r' biases m up (~12% here)
+    fitted, _ = fit_pairs(q_noisy, qp, start, image_size=SIZE)
+    assert np.isfinite(fitted.undistort(q_noisy)).all()

@@ -23,6 +23,7 @@ Kannala and Brandt place the asymmetric terms.
 from __future__ import annotations
 
 import numpy as np
+import scipy.linalg
 import scipy.optimize
 
 from .._checks import check_flag, check_int, check_points
@@ -83,9 +84,11 @@ class FisheyeModel(ComponentMajorModel):
     """Inverse Kannala-Brandt fisheye ``x / r tan(m theta(r)) / m``, closed form distorted -> ideal.
 
     Parameters ``m`` (= S / f), ``k1..kn`` (option ``radial`` 0..4, default 3), ``p1, p2``
-    (option ``tangential``, default False). ``radial=3`` because an OpenCV/Kannala-Brandt fisheye
-    (four coefficients in the distort direction) is fitted to ~1e-3 px on a 126-degree 640x480 image
-    with it, against ~0.03 px with 2 (benchmarks/bench_model_families.py), and 4 buys little more.
+    (option ``tangential``, default False). ``radial=3``: on 640x480 it fits an OpenCV
+    (Kannala-Brandt, four coefficients, distort direction) fisheye of 126 / 150 degrees diagonal to
+    1.4e-4 / 2.1e-3 px RMS, against 1e-2 / 3e-2 px with 2; 4 reaches ~5e-6 px but m and k1 are
+    then correlated to 0.99994 and LM needs hundreds of iterations
+    (benchmarks/bench_model_families.py).
     """
 
     name = "fisheye"
@@ -189,11 +192,13 @@ class FisheyeModel(ComponentMajorModel):
         solve. Then for fixed ``m`` the angle is known from the ideal radius,
         ``theta = atan(m r_p)/m``, and ``theta(r') - r' = sum_i k_i r'^(2i+1)`` is linear in k (one
         solve, residual in units of the distorted radius; the design does not depend on m, so it
-        is factored once). ``m`` minimises that residual: a scan of ``grid`` values (the farthest
-        ideal point's angle 0..89.9 degrees in equal steps, m = 0 included), then bounded Brent
+        is factored once). ``m`` minimises that residual: a scan of ``grid`` values (the median ideal
+        point's angle 0..89.9 degrees in equal steps, m = 0 included), then bounded Brent
         around the ``brackets`` lowest local minima of the scan (the residual is multimodal in m
         when k absorbs most of tan's curvature), then up to ``polish`` Gauss-Newton steps on m.
-        Exact for noise-free pairs of the family. Returns ``m >= 0``.
+        A solution that would put a pair beyond 90 degrees is moved down to the largest m that
+        keeps every pair inside (m = 0 always does), so the start is finite on its data. Exact for noise-free pairs of the family.
+        Returns ``m >= 0``.
         """
         X, Y = x_in[:, 0], x_in[:, 1]
         U, V = x_out[:, 0], x_out[:, 1]
@@ -213,7 +218,8 @@ class FisheyeModel(ComponentMajorModel):
         r = np.hypot(Xp, Yp)
         nk = self.config["radial"]
         A = np.column_stack([r ** (2 * i + 1) for i in range(1, nk + 1)]) if nk else np.zeros((len(r), 0))
-        Q = np.linalg.qr(A / np.maximum(np.linalg.norm(A, axis=0), 1e-300))[0] if nk else A
+        norms = np.maximum(np.linalg.norm(A, axis=0), 1e-300)
+        Q, Rf = np.linalg.qr(A / norms)
 
         def rhs(m):
             return rp * _atan_ratio(m * rp) - r
@@ -226,21 +232,37 @@ class FisheyeModel(ComponentMajorModel):
             res = residual(m)
             return float(res @ res)
 
-        rmax = float(rp.max()) if rp.size else 0.0
+        def inside(m):  # the fitted angle m theta(r') = m (theta_p - res) below 90 degrees at every pair
+            b = rhs(m)
+            return bool(np.all(np.abs(m * (b + r - (b - Q @ (Q.T @ b)))) < np.pi / 2 - 1e-9))
+
+        pos = rp[rp > 0]
         m_best = 0.0
-        if rmax > 0:
-            ms = np.tan(np.radians(np.linspace(0.0, 89.9, grid))) / rmax
-            errs = np.array([objective(mm) for mm in ms])
+        if pos.size:
+            ms = np.tan(np.radians(np.linspace(0.0, 89.9, grid))) / float(np.median(pos))
+            errs = np.array([objective(mm) if inside(mm) else np.inf for mm in ms])
             # every local minimum of the scan (the objective is multimodal where k absorbs most of
-            # tan's curvature), the lowest few polished by bounded Brent
-            inner = np.flatnonzero((errs[1:-1] <= errs[:-2]) & (errs[1:-1] <= errs[2:])) + 1
+            # tan's curvature; pairs beyond 90 degrees count as infinite), the lowest few polished
+            # by bounded Brent; a polished m beyond the domain goes back to its boundary (bisection)
+            fin = np.isfinite(errs)
+            inner = np.flatnonzero(fin[1:-1] & (errs[1:-1] <= errs[:-2]) & (errs[1:-1] <= errs[2:])) + 1
             cands = sorted(set(inner.tolist()) | {int(np.argmin(errs))}, key=lambda j: errs[j])[:brackets]
             best_err = np.inf
             for j in cands:
+                if not fin[j]:
+                    continue
                 lo, hi = ms[max(j - 1, 0)], ms[min(j + 1, grid - 1)]
                 res = scipy.optimize.minimize_scalar(objective, bounds=(lo, hi), method="bounded",
                                                      options={"xatol": 1e-15 * max(hi, 1.0), "maxiter": 200})
-                mj, ej = (float(res.x), float(res.fun)) if res.fun <= errs[j] else (float(ms[j]), float(errs[j]))
+                mj, ej = float(res.x), float(res.fun)
+                if not ej <= errs[j]:
+                    mj, ej = float(ms[j]), float(errs[j])
+                elif not inside(mj):
+                    good, bad = float(ms[j]), mj
+                    for _ in range(40):
+                        mid = 0.5 * (good + bad)
+                        good, bad = (mid, bad) if inside(mid) else (good, mid)
+                    mj, ej = good, objective(good)
                 if ej < best_err:
                     m_best, best_err = mj, ej
             # Brent stops at ~sqrt(eps) relative; Gauss-Newton on m (variable projection, the
@@ -255,8 +277,9 @@ class FisheyeModel(ComponentMajorModel):
                 cand = m_best - float(res @ d) / dd
                 rc = residual(cand)
                 ec = float(rc @ rc)
-                if not ec < best_err:
+                if not (ec < best_err and inside(cand)):
                     break
                 m_best, res, best_err = cand, rc, ec
-        k = least_squares([A], [rhs(m_best)]) if nk else np.zeros(0)
+        # k from the same factor as the angles checked above (R is triangular, nk x nk)
+        k = scipy.linalg.solve_triangular(Rf, Q.T @ rhs(m_best)) / norms if nk else np.zeros(0)
         return np.concatenate([[m_best], k] + out)

@@ -27,9 +27,12 @@ class RationalModel(ComponentMajorModel):
 
     Options: ``num`` 0..3 (a1..a3, default 1), ``den`` 0..3 (b1..b3, default 2), ``tangential``
     (p1, p2, default True), ``prism`` (s1, s2, default False). Parameters in that order.
-    The default 1/2 is the smallest that fits a strong wide-angle lens (division-like, and the
-    inverse of OpenCV's rational lenses) to ~0.01 px on 640x480 (benchmarks/bench_model_families.py);
-    ``num=0, den=1`` is the one-parameter division model.
+    The default 1/2 is the smallest combination that fits the
+    wide lenses of benchmarks/bench_model_families.py to < 1e-3 px RMS on 640x480 (a 126-degree
+    Kannala-Brandt fisheye 7.6e-4 px, a division lens exactly, the paper's hard lens 1.5e-5 px);
+    ``num=0, den=1`` is the one-parameter division model. Where N and D nearly share a factor
+    (e.g. 2/2 and up on a division-like lens) the coefficients are ill-determined though the map
+    is not.
     """
 
     name = "rational"
