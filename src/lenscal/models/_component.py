@@ -84,9 +84,8 @@ class ComponentMajorModel(DistortionModel):
         if level < 1:
             return out, None, None
         rho = S[0] / S[1]
-        a, b, cc, d = Jg
-        dq = (a + np.zeros(qx.shape), b * rho + np.zeros(qx.shape), cc / rho + np.zeros(qx.shape),
-              d + np.zeros(qx.shape))
+        a, b, cc, d = (e if np.shape(e) == qx.shape else np.full(qx.shape, e) for e in Jg)
+        dq = (a, b * rho, cc / rho, d)
         if level < 2:
             return out, dq, None
         P = B.shape[1]
