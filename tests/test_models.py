@@ -10,9 +10,10 @@ from lenscal.models import (MODELS, DistortionModel, InverseResult, OpenCVModel,
                             make_model, model_from_dict)
 
 # ---------------------------------------------------------------------------- configurations
-# The paper's "hard" lens on scale 750 (simulation, section 5.2), 640x480 image, centre (305, 257).
-POLY_COEFFS = {"k1": -0.3, "k2": -0.045, "k3": -0.01, "k4": -0.002, "p1": -0.005, "p2": -0.00025,
-               "s1": 0.001, "s2": 0.001}
+# The paper's "hard" lens on scale 750 (simulation, section 5.2), 640x480 image, centre (305, 257);
+# k5, k6 small higher-order terms of the same sign.
+POLY_COEFFS = {"k1": -0.3, "k2": -0.045, "k3": -0.01, "k4": -0.002, "k5": -0.0004, "k6": -0.0001,
+               "p1": -0.005, "p2": -0.00025, "s1": 0.001, "s2": 0.001}
 # OpenCV's calibrateCamera result on opencv-stereo-left (../shared/data), 640x480.
 CV_K = np.array([[532.8269254204805, 0.0, 342.48713656206417],
                  [0.0, 532.9457148226584, 233.85621483667413], [0.0, 0.0, 1.0]])
@@ -25,19 +26,41 @@ CV_DIST = {
     12: [-0.28088116148372966, 0.025172448309350542, 0.0012165704206999598, -0.00013548579033167719,
          0.16344742989549432, 0.01, -0.002, 0.0005, 1e-3, -5e-4, 8e-4, -2e-4],
 }
+# A strong wide-angle lens in the rational model's undistort direction on scale 400 (the
+# half-diagonal of 640x480): the corner is pushed out by ~30% (division-like, b1 = -0.25).
+RATIONAL_COEFFS = {"a1": 0.05, "a2": -0.01, "a3": 0.002, "b1": -0.25, "b2": 0.02, "b3": -0.003,
+                   "p1": -0.002, "p2": 0.001, "s1": 0.0008, "s2": -0.0005}
+# A ~125-degree (diagonal) fisheye: focal 350 px on scale 400 (m = S/f), inverse-KB angle
+# polynomial Theta(t) = t (1 - 0.045 t^2 + 0.005 t^4 - 0.0006 t^6 + 5e-5 t^8), t = rho_d / f,
+# i.e. k_i = c_i m^2i on the model's scale.
+FISHEYE_F, FISHEYE_S = 350.0, 400.0
+FISHEYE_M = FISHEYE_S / FISHEYE_F
+FISHEYE_C = (-0.045, 0.005, -0.0006, 0.00005)
+FISHEYE_COEFFS = dict({"m": FISHEYE_M, "p1": -0.002, "p2": 0.001},
+                      **{f"k{i + 1}": c * FISHEYE_M ** (2 * i + 2) for i, c in enumerate(FISHEYE_C)})
 
 POLY_CONFIGS = [dict(radial=r, tangential=t, prism=p) for r in (1, 2, 3, 4)
-                for t, p in ((False, False), (True, False), (True, True), (False, True))]
+                for t, p in ((False, False), (True, False), (True, True), (False, True))] + [
+    dict(radial=r, tangential=t, prism=t) for r in (5, 6) for t in (False, True)]
 OPENCV_CONFIGS = [dict(n=n) for n in (4, 5, 8, 12)]
-CONFIGS = {"polynomial": POLY_CONFIGS, "opencv": OPENCV_CONFIGS}
-IMAGE = {"polynomial": (640, 480), "opencv": (640, 480)}
+RATIONAL_CONFIGS = [dict(num=0, den=1, tangential=False, prism=False), dict(num=1, den=2, tangential=True, prism=False),
+                    dict(num=2, den=2, tangential=True, prism=True), dict(num=3, den=3, tangential=True, prism=True),
+                    dict(num=0, den=3, tangential=False, prism=True), dict(num=2, den=0, tangential=True, prism=False)]
+FISHEYE_CONFIGS = [dict(radial=r, tangential=t) for r, t in ((0, False), (2, False), (3, False), (4, False),
+                                                             (2, True), (4, True))]
+CONFIGS = {"polynomial": POLY_CONFIGS, "opencv": OPENCV_CONFIGS, "rational": RATIONAL_CONFIGS,
+           "fisheye": FISHEYE_CONFIGS}
+IMAGE = {"polynomial": (640, 480), "opencv": (640, 480), "rational": (640, 480), "fisheye": (640, 480)}
+REALISTIC = {"polynomial": ((305.0, 257.0), 750.0, POLY_COEFFS), "rational": ((318.5, 241.7), 400.0, RATIONAL_COEFFS),
+             "fisheye": ((322.4, 236.9), FISHEYE_S, FISHEYE_COEFFS)}
 
 
 def realistic(name, config) -> DistortionModel:
     """A model of the registry with realistic coefficients for ``config``."""
-    if name == "polynomial":
-        probe = make_model(name, centre=(305.0, 257.0), scale=750.0, **config)
-        return probe.with_coeffs([POLY_COEFFS[k] for k in probe.param_names])
+    if name in REALISTIC:
+        centre, scale, coeffs = REALISTIC[name]
+        probe = make_model(name, centre=centre, scale=scale, **config)
+        return probe.with_coeffs([coeffs[k] for k in probe.param_names])
     if name == "opencv":
         return make_model(name, centre=CV_K[:2, 2], scale=(CV_K[0, 0], CV_K[1, 1]),
                           coeffs=CV_DIST[config["n"]], **config)
@@ -98,7 +121,7 @@ def assert_jac_close(J, Jn, rtol, atol):
 
 # ---------------------------------------------------------------------------- registry
 def test_registry_contents():
-    assert set(MODELS) >= {"polynomial", "opencv"}
+    assert set(MODELS) >= {"polynomial", "opencv", "rational", "fisheye"}
     for name, cls in MODELS.items():
         assert cls.name == name
         assert issubclass(cls, DistortionModel)
@@ -108,8 +131,9 @@ def test_registry_contents():
 
 
 def test_make_model_unknown_name_or_option():
-    with pytest.raises(InputError, match="unknown distortion model 'fisheye'; known: polynomial, opencv"):
-        make_model("fisheye", centre=(0, 0), scale=1)
+    with pytest.raises(InputError, match="unknown distortion model 'brown'; known: polynomial, opencv, rational, "
+                                         "fisheye"):
+        make_model("brown", centre=(0, 0), scale=1)
     with pytest.raises(InputError, match="unknown distortion model"):
         make_model(["polynomial"], centre=(0, 0), scale=1)
     with pytest.raises(InputError, match="bad option for the polynomial model.*'order'"):
@@ -119,10 +143,10 @@ def test_make_model_unknown_name_or_option():
 
 
 @pytest.mark.parametrize("name, config, match", [
-    ("polynomial", dict(radial=5), "`radial` must be an integer 0..4, got 5"),
-    ("polynomial", dict(radial=-1), "`radial` must be an integer 0..4"),
-    ("polynomial", dict(radial=2.0), "`radial` must be an integer 0..4"),
-    ("polynomial", dict(radial=True), "`radial` must be an integer 0..4"),
+    ("polynomial", dict(radial=7), "`radial` must be an integer 0..6, got 7"),
+    ("polynomial", dict(radial=-1), "`radial` must be an integer 0..6"),
+    ("polynomial", dict(radial=2.0), "`radial` must be an integer 0..6"),
+    ("polynomial", dict(radial=True), "`radial` must be an integer 0..6"),
     ("polynomial", dict(tangential=1), "`tangential` must be true or false, got 1"),
     ("polynomial", dict(prism="yes"), "`prism` must be true or false"),
     ("opencv", dict(n=6), "`n` of the opencv model must be 4, 5, 8 or 12, got 6"),
@@ -175,7 +199,7 @@ def test_inverse_info_reports_success(model):
     info = model.undistort_info(q) if model.closed_form == "distort" else model.distort_info(q)
     assert isinstance(info, InverseResult)
     assert info.success and info.converged.all()
-    assert 0 < info.iterations <= 60
+    assert 0 <= info.iterations <= 60  # 0: a family's own start can be exact (fisheye, radial 0)
     assert info.max_error < 1e-10
     closed = model.distort_info(q) if model.closed_form == "distort" else model.undistort_info(q)
     assert closed.success and closed.iterations == 0
@@ -422,11 +446,12 @@ def test_rescaled_is_the_same_pixel_map(config, new_scale):
 
 
 def test_rescaled_coefficient_powers():
-    m = PolynomialModel([0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8], centre=(0, 0), scale=100.0,
-                        radial=4, tangential=True, prism=True)
+    m = PolynomialModel([0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 1.0], centre=(0, 0), scale=100.0,
+                        radial=6, tangential=True, prism=True)
     f = 2.0
     np.testing.assert_allclose(m.rescaled(200.0).coeffs,
-                               [0.1 * f ** 2, 0.2 * f ** 4, 0.3 * f ** 6, 0.4 * f ** 8, 0.5 * f, 0.6 * f, 0.7 * f, 0.8 * f])
+                               [0.1 * f ** 2, 0.2 * f ** 4, 0.3 * f ** 6, 0.4 * f ** 8, 0.5 * f ** 10, 0.6 * f ** 12,
+                                0.7 * f, 0.8 * f, 0.9 * f, 1.0 * f])
 
 
 def test_rescaled_needs_isotropic_scale():

@@ -8,6 +8,10 @@ Registered families (:data:`MODELS`):
 
 - ``polynomial`` (:class:`PolynomialModel`): the paper's model, closed form distorted -> ideal.
 - ``opencv`` (:class:`OpenCVModel`): OpenCV's model, closed form ideal -> distorted.
+- ``rational`` (:class:`RationalModel`): ``x N(r^2)/D(r^2)`` (division model included) plus the
+  paper's tangential/prism terms, closed form distorted -> ideal.
+- ``fisheye`` (:class:`FisheyeModel`): inverse Kannala-Brandt, ``x/r tan(m theta(r))/m`` with an
+  angle polynomial ``theta(r)`` and ``m = S/f``, closed form distorted -> ideal; beyond ~100 degrees.
 - ``kannala_brandt`` (:class:`KannalaBrandtModel`): ``cv2.fisheye``'s model, closed form ideal -> distorted.
 
 Adding a family (the recipe):
@@ -22,7 +26,9 @@ Adding a family (the recipe):
    least-squares fit of its linearisation about zero (e.g. a rational model, linear after
    multiplying out its denominator).
 3. For the fast first-order refinement, :meth:`DistortionModel.forward_xy` (component-major) has
-   a generic implementation; override it when a vectorised one pays.
+   a generic implementation; override it when a vectorised one pays (or subclass
+   :class:`lenscal.models._component.ComponentMajorModel` and write the map once, component-major,
+   in ``_parts_xy``: ``forward``, ``forward_dq``, ``forward_xy`` and ``_g`` come from it).
 4. Add the class to :data:`MODELS` below. The contract tests (``tests/test_models.py``) run over
    the registry: identity, round trips, Jacobians against finite differences, serialisation.
 """
@@ -30,14 +36,17 @@ from __future__ import annotations
 
 from ..errors import InputError
 from .base import DistortionModel, InverseResult, invert
+from .fisheye import FisheyeModel
 from .kannala_brandt import KannalaBrandtModel
 from .opencv import OpenCVModel
 from .polynomial import PolynomialModel
+from .rational import RationalModel
 
-__all__ = ["DistortionModel", "PolynomialModel", "OpenCVModel", "KannalaBrandtModel", "MODELS", "make_model", "model_from_dict",
-           "invert", "InverseResult"]
+__all__ = ["DistortionModel", "PolynomialModel", "OpenCVModel", "RationalModel", "FisheyeModel", "KannalaBrandtModel",
+           "MODELS", "make_model", "model_from_dict", "invert", "InverseResult"]
 
-MODELS: dict[str, type[DistortionModel]] = {m.name: m for m in (PolynomialModel, OpenCVModel, KannalaBrandtModel)}
+MODELS: dict[str, type[DistortionModel]] = {m.name: m for m in (PolynomialModel, RationalModel, FisheyeModel, OpenCVModel,
+                                                                 KannalaBrandtModel)}
 
 
 def make_model(name: str, *, centre, scale, coeffs=None, **config) -> DistortionModel:
