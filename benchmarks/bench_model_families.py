@@ -11,7 +11,7 @@ Four "true" lenses on a 640x480 image, each written here independently of lensca
   kind wide-angle rational fits give (large, nearly cancelling numerator and denominator):
   k1 1.8, k2 0.35, k3 0.004, k4 2.2, k5 0.9, k6 0.06, p1 4e-4, p2 -3e-4, f = 420 px.
 - ``division``: ``x_u = x_d / (1 + lambda r_d^2)``, lambda = -0.3 on the half-diagonal (400 px).
-- ``paper-hard``: the paper's hard polynomial (``lenscal.synthetic.truth_model("hard")``).
+- ``paper-hard``: the paper's hard polynomial (``lenscal.evaluation.synthetic.truth_model("hard")``).
 
 Dense noise-free pairs (distorted grid every 4 px, ideal = the truth's undistortion) are fitted by
 every family configuration: the closed form (``fit_closed_form``, centre at the image centre,
@@ -33,9 +33,9 @@ import cv2
 import numpy as np
 
 from lenscal.errors import LenscalError
-from lenscal.fit import fit_closed_form, fit_pairs
+from lenscal.methods.fit import fit_closed_form, fit_pairs
 from lenscal.models import make_model
-from lenscal.synthetic import truth_model
+from lenscal.evaluation.synthetic import truth_model
 
 W, H = 640, 480
 SIZE = (W, H)

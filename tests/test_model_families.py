@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from lenscal import InputError
-from lenscal.fit import fit_closed_form, fit_pairs
+from lenscal.methods.fit import fit_closed_form, fit_pairs
 from lenscal.models import MODELS, FisheyeModel, PolynomialModel, RationalModel, make_model, model_from_dict
 from lenscal.models.fisheye import tan_ratio
 

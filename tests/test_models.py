@@ -49,10 +49,13 @@ RATIONAL_CONFIGS = [dict(num=0, den=1, tangential=False, prism=False), dict(num=
 FISHEYE_CONFIGS = [dict(radial=r, tangential=t) for r, t in ((0, False), (2, False), (3, False), (4, False),
                                                              (2, True), (4, True))]
 CONFIGS = {"polynomial": POLY_CONFIGS, "opencv": OPENCV_CONFIGS, "rational": RATIONAL_CONFIGS,
-           "fisheye": FISHEYE_CONFIGS}
-IMAGE = {"polynomial": (640, 480), "opencv": (640, 480), "rational": (640, 480), "fisheye": (640, 480)}
+           "fisheye": FISHEYE_CONFIGS, "kannala_brandt": [{}]}
+IMAGE = {"polynomial": (640, 480), "opencv": (640, 480), "rational": (640, 480), "fisheye": (640, 480),
+         "kannala_brandt": (640, 480)}
+# cv2.fisheye's model of a ~136 degree (diagonal) fisheye on 640x480
+KB_COEFFS = {"k1": 0.02, "k2": -0.004, "k3": 0.001, "k4": -0.0002}
 REALISTIC = {"polynomial": ((305.0, 257.0), 750.0, POLY_COEFFS), "rational": ((318.5, 241.7), 400.0, RATIONAL_COEFFS),
-             "fisheye": ((322.4, 236.9), FISHEYE_S, FISHEYE_COEFFS)}
+             "fisheye": ((322.4, 236.9), FISHEYE_S, FISHEYE_COEFFS), "kannala_brandt": ((323.0, 236.0), 330.0, KB_COEFFS)}
 
 
 def realistic(name, config) -> DistortionModel:
@@ -68,7 +71,7 @@ def realistic(name, config) -> DistortionModel:
 
 
 CASES = [(name, cfg) for name in MODELS for cfg in CONFIGS.get(name, [None])]
-IDS = [f"{n}-" + ("-".join(f"{k}{v}" for k, v in c.items()) if c else "missing") for n, c in CASES]
+IDS = [f"{n}-" + ("-".join(f"{k}{v}" for k, v in c.items()) if c is not None else "missing") for n, c in CASES]
 
 
 @pytest.fixture(params=CASES, ids=IDS)
@@ -131,8 +134,8 @@ def test_registry_contents():
 
 
 def test_make_model_unknown_name_or_option():
-    with pytest.raises(InputError, match="unknown distortion model 'brown'; known: polynomial, opencv, rational, "
-                                         "fisheye"):
+    with pytest.raises(InputError, match="unknown distortion model 'brown'; known: polynomial, rational, fisheye, "
+                                         "opencv, kannala_brandt"):
         make_model("brown", centre=(0, 0), scale=1)
     with pytest.raises(InputError, match="unknown distortion model"):
         make_model(["polynomial"], centre=(0, 0), scale=1)
@@ -175,6 +178,12 @@ def test_zero_coefficients_are_identity(model):
     assert np.all(m0.coeffs == 0) and np.array_equal(m0.centre, model.centre)
     assert m0 == make_model(model.name, centre=model.centre, scale=model.scale, **model.config)
     q = image_grid(IMAGE[model.name], 20.0)
+    if not model.zero_is_identity:  # cv2.fisheye's model: zero coefficients are the equidistant lens
+        x = (q - m0.centre) / m0.scale
+        r = np.hypot(x[:, 0], x[:, 1])
+        f = np.where(r > 0, np.arctan(r) / np.where(r > 0, r, 1), 1.0)
+        np.testing.assert_allclose(m0.distort(q), m0.centre + m0.scale * x * f[:, None], rtol=0, atol=1e-9)
+        return
     np.testing.assert_allclose(m0.undistort(q), q, rtol=0, atol=1e-12)
     np.testing.assert_allclose(m0.distort(q), q, rtol=0, atol=1e-12)
     _, dq, dth = m0.undistort(q, jacobians=True)

@@ -122,6 +122,7 @@ class DistortionModel:
 
     name: ClassVar[str] = ""
     closed_form: ClassVar[str] = ""
+    zero_is_identity: ClassVar[bool] = True  # zero coefficients map every pixel to itself
 
     def __init__(self, coeffs=None, *, centre, scale, **config):
         self.config = self._check_config(**config)

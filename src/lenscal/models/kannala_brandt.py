@@ -25,6 +25,7 @@ class KannalaBrandtModel(DistortionModel):
 
     name = "kannala_brandt"
     closed_form = "distort"
+    zero_is_identity = False  # zero coefficients: the equidistant fisheye, theta_d = theta
     _NAMES = ("k1", "k2", "k3", "k4")
 
     @classmethod
