@@ -55,7 +55,7 @@ def test_trial_seed_deterministic_and_distinct():
 
 
 def test_resolve_methods():
-    assert X.resolve_methods("hmldc,fccm") == [("hmldc", {}), ("fccm", {})]
+    assert X.resolve_methods("hmldc,fccm") == [("hmldc", {"radial": 2}), ("fccm", {})]  # the paper's model
     assert X.resolve_methods(["fccm"], {"fccm": {"variant": "k3"}}) == [("fccm", {"variant": "k3"})]
     with pytest.raises(InputError, match="unknown method 'zhang'"):
         X.resolve_methods("hmldc,zhang")

@@ -156,7 +156,7 @@ def test_full_refinement_reaches_the_homography_fit_optimum():
     constrained fit (the longer route) ends at the same optimum: equal cost and field error."""
     from lenscal.methods.refine import refine_full
     sim = simulate("soft", 0.5, rng=3)
-    direct = hmldc(sim.train)
+    direct = hmldc(sim.train, radial=2)  # the same (paper's) model on both routes
     staged = hmldc(sim.train, refine="none")
     rv = np.array([staged.poses[n]["rvec"] for n in sim.train.names])
     tv = np.array([staged.poses[n]["tvec"] for n in sim.train.names])

@@ -11,6 +11,7 @@ import numpy as np
 
 from .._io import write_atomic
 from ..errors import InputError
+from ..evaluation.synthetic import LEVELS
 
 __all__ = ["read_points_csv", "points_csv", "register_cli"]
 
@@ -87,7 +88,8 @@ def register_cli(sub) -> None:
     s = sub.add_parser("simulate", help="the paper's simulation: train.json, test.json, truth.json",
                        description="The paper's section 5.2: 640x480, alpha=beta=750 px, 28x40 corners of 7.5 mm, "
                        "tilts up to 70 deg, noise sigma growing to 2 sigma at 70 deg; test views noise-free.")
-    s.add_argument("--level", choices=["hard", "soft", "none"], default="hard", help="distortion level")
+    s.add_argument("--level", choices=list(LEVELS), default="hard",
+                   help="the lens: the paper's hard, soft, none, or our wide fisheye, rational, division")
     s.add_argument("--sigma", type=float, default=0.1, help="corner noise of a fronto-parallel board, px")
     s.add_argument("--seed", type=int, default=0, help="random seed")
     s.add_argument("--train", type=int, default=15, help="training views (15)")

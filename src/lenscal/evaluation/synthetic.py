@@ -18,30 +18,55 @@ from .._io import dumps, read_json, write_atomic
 from ..board import Board
 from ..errors import InputError
 from ..estimation.pinhole import project
-from ..models import DistortionModel, PolynomialModel, model_from_dict
+from ..models import DistortionModel, make_model, model_from_dict
 from ..observations import Observations, View, save_observations
 
-__all__ = ["LEVELS", "SimulatedCamera", "Simulation", "simulate", "save_simulation", "load_truth",
-           "truth_model", "FORMAT_TRUTH"]
+__all__ = ["LEVELS", "PAPER_LEVELS", "WIDE_LEVELS", "SimulatedCamera", "Simulation", "simulate", "save_simulation",
+           "load_truth", "truth_model", "level_focal", "FORMAT_TRUTH"]
 
 FORMAT_TRUTH = "lenscal.truth/1"
 SCALE = 750.0
 LEVELS = {
-    # coefficients on the normalisation scale 750 px (dimensionless), centre in pixels
-    "hard": {"coeffs": {"k1": -0.3, "k2": -0.045, "p1": -0.005, "p2": -0.00025}, "centre": (305.0, 257.0)},
-    "soft": {"coeffs": {"k1": -0.2, "k2": 0.0, "p1": 0.0, "p2": 0.0}, "centre": (317.0, 244.0)},
-    "none": {"coeffs": {"k1": 0.0, "k2": 0.0, "p1": 0.0, "p2": 0.0}, "centre": (320.0, 240.0)},
+    # the paper's lenses (section 5.2): polynomial coefficients on the normalisation scale 750 px
+    # (dimensionless), centre in pixels, focal 750 px
+    "hard": {"model": "polynomial", "config": {"radial": 2, "tangential": True},
+             "coeffs": {"k1": -0.3, "k2": -0.045, "p1": -0.005, "p2": -0.00025}, "centre": (305.0, 257.0)},
+    "soft": {"model": "polynomial", "config": {"radial": 2, "tangential": True},
+             "coeffs": {"k1": -0.2, "k2": 0.0, "p1": 0.0, "p2": 0.0}, "centre": (317.0, 244.0)},
+    "none": {"model": "polynomial", "config": {"radial": 2, "tangential": True},
+             "coeffs": {"k1": 0.0, "k2": 0.0, "p1": 0.0, "p2": 0.0}, "centre": (320.0, 240.0)},
+    # strongly distorted lenses of ours, each in a family of its own, on the same 640x480 sensor:
+    # a Kannala-Brandt fisheye (cv2.fisheye's model) of ~136 degrees over the diagonal
+    "fisheye": {"model": "kannala_brandt", "config": {}, "focal": 330.0, "centre": (323.0, 236.0),
+                "coeffs": {"k1": 0.02, "k2": -0.004, "k3": 0.001, "k4": -0.0002}},
+    # an OpenCV rational lens (k1..k6, p1 p2) of ~133 degrees, its corners compressed to 0.41
+    "rational": {"model": "opencv", "config": {"n": 8}, "focal": 430.0, "centre": (321.0, 238.0),
+                 "coeffs": {"k1": 0.1, "k2": 0.007, "p1": 0.0005, "p2": -0.0003, "k3": 0.003, "k4": 0.46,
+                            "k5": 0.045, "k6": 0.007}},
+    # a division lens (Fitzgibbon's x_u = x_d / (1 + lambda r_d^2)) of ~114 degrees
+    "division": {"model": "rational", "config": {"num": 0, "den": 1, "tangential": False, "prism": False},
+                 "focal": 400.0, "centre": (318.0, 243.0), "coeffs": {"b1": -0.35}},
 }
+PAPER_LEVELS = ("hard", "soft", "none")
+WIDE_LEVELS = ("fisheye", "rational", "division")
 
 
-def truth_model(level: str) -> PolynomialModel:
-    """The paper's distortion for ``level`` ("hard", "soft" or "none")."""
+def truth_model(level: str) -> DistortionModel:
+    """The true distortion of ``level``: the paper's "hard", "soft" or "none" (polynomial, scale
+    750 px) or one of ours, "fisheye", "rational", "division" (see :data:`LEVELS`; scale = the
+    lens's focal length)."""
     if level not in LEVELS:
         raise InputError(f"unknown distortion level {level!r}; expected one of {', '.join(LEVELS)}")
     L = LEVELS[level]
-    c = L["coeffs"]
-    return PolynomialModel([c["k1"], c["k2"], c["p1"], c["p2"]], centre=L["centre"], scale=SCALE,
-                           radial=2, tangential=True, prism=False)
+    probe = make_model(L["model"], centre=L["centre"], scale=L.get("focal", SCALE), **L["config"])
+    return probe.with_coeffs([L["coeffs"][k] for k in probe.param_names])
+
+
+def level_focal(level: str) -> float:
+    """The focal length (px) of the simulated camera of ``level``."""
+    if level not in LEVELS:
+        raise InputError(f"unknown distortion level {level!r}; expected one of {', '.join(LEVELS)}")
+    return float(LEVELS[level].get("focal", SCALE))
 
 
 @dataclass(frozen=True)
@@ -114,13 +139,29 @@ def _random_pose(rng, board, K, size, tilt, margin, dist):
 
 def simulate(level: str = "hard", sigma: float = 0.1, *, rng=0, n_train: int = 15, n_test: int = 5,
              board: Board | None = None, max_tilt_deg: float = 70.0, image_size=(640, 480),
-             focal: float = 750.0, distortion: DistortionModel | None = None, margin: float = 2.0,
+             focal: float | None = None, distortion: DistortionModel | None = None, margin: float = 2.0,
              test_sigma: float = 0.0) -> Simulation:
-    """Simulate the paper's experiment; returns train/test observations and the truth.
+    """Simulate the paper's experiment (or one of our wide lenses); returns train/test observations
+    and the truth.
 
-    ``rng`` is a numpy Generator or a seed; poses and noise come from independent streams, so one
-    seed gives the same geometry at every noise level. Tilts are spread evenly over [0, max_tilt]
-    across all views (shuffled), so both splits see a range of tilts.
+    Parameters
+    ----------
+    level : str
+        The lens: "hard", "soft", "none" (the paper's) or "fisheye", "rational", "division" (ours,
+        see :data:`LEVELS`).
+    sigma : float
+        Corner noise (px) of a fronto-parallel training board, growing to 2 sigma at 70 degrees.
+    rng : numpy Generator or int
+        Poses and noise come from independent streams, so one seed gives the same geometry at
+        every noise level.
+    n_train, n_test : int
+        Views; tilts are spread evenly over [0, max_tilt_deg] across all of them (shuffled).
+    focal : float or None
+        Focal length px (default: the level's, 750 px for the paper's lenses).
+    distortion : DistortionModel or None
+        A true lens of your own instead of the level's.
+
+    Every board lies wholly inside the distorted image (``margin`` px).
     """
     if not (np.isfinite(sigma) and sigma >= 0):
         raise InputError(f"`sigma` must be a non-negative number, got {sigma!r}")
@@ -131,6 +172,7 @@ def simulate(level: str = "hard", sigma: float = 0.1, *, rng=0, n_train: int = 1
     rng, noise_rng = np.random.default_rng(rng).spawn(2)
     board = board or Board(rows=28, cols=40, spacing=7.5, unit="mm")
     w, h = image_size
+    focal = level_focal(level) if focal is None else float(focal)
     K = np.array([[focal, 0, (w) / 2.0], [0, focal, (h) / 2.0], [0, 0, 1.0]])
     dist = distortion if distortion is not None else truth_model(level)
     n = n_train + n_test

@@ -113,9 +113,15 @@ def _method_table() -> dict:
     return dict(METHODS)
 
 
+# the experiments compare the methods on the paper's model (radial 2 + tangential): hmldc's own
+# default chooses its model from the data (``--set hmldc:model=auto`` asks for that here too)
+PAPER_MODEL = {"hmldc": {"radial": 2}}
+
+
 def resolve_methods(names, options=None) -> list[tuple[str, dict]]:
     """Validate method names (:data:`lenscal.methods.METHODS`) and their options (``options`` =
-    {method: {option: value}}) -> [(name, options)]; unknown ones -> InputError."""
+    {method: {option: value}}, over :data:`PAPER_MODEL`) -> [(name, options)]; unknown ones ->
+    InputError."""
     if isinstance(names, str):
         names = [n.strip() for n in names.split(",") if n.strip()]
     names = list(names)
@@ -130,7 +136,7 @@ def resolve_methods(names, options=None) -> list[tuple[str, dict]]:
     out = []
     for n in names:
         _, fn = resolve_method(n)
-        opts = dict(options.get(n, {}))
+        opts = dict(PAPER_MODEL.get(n, {}), **options.get(n, {}))
         check_method_options(n, fn, opts)
         out.append((n, opts))
     return out

@@ -1,6 +1,6 @@
-"""Stages shared by the metric methods: the model template, the closed-form start, and the
-finish (Zhang on the undistorted corners, the optional full refinement, the Calibration with its
-diagnostics and warnings).
+"""Stages shared by the metric methods: the model to fit, the closed-form start, Zhang on the
+undistorted corners, the full refinement, and the finish (the Calibration with its diagnostics
+and warnings).
 """
 from __future__ import annotations
 
@@ -14,15 +14,42 @@ from ..estimation.pinhole import apply_homography, calibrate_from_homographies, 
 from ..models import DistortionModel, PolynomialModel, make_model
 from .fit import fit_closed_form
 
-__all__ = ["model_template", "initial_model", "finish", "centre_border_warning", "fit_summary"]
+__all__ = ["FAMILY_DEFAULTS", "model_config", "model_template", "initial_model", "pinhole_start", "refine",
+           "fit_full", "finish", "record_refinement", "centre_border_warning", "fit_summary"]
 
 
-def model_template(obs, model, radial, tangential, prism, scale):
-    if model != "polynomial":
-        raise InputError(f"this method fits the paper's polynomial model; got model={model!r}")
+FAMILY_DEFAULTS = {
+    # the configuration of each family's model when only the family is named
+    "polynomial": {"radial": 2, "tangential": True, "prism": False},   # the paper's model
+    "rational": {"num": 1, "den": 2, "tangential": True, "prism": False},
+    "fisheye": {"radial": 3, "tangential": False},
+}
+
+
+def model_config(model, given) -> tuple[str, dict]:
+    """The family and configuration of a forced model: ``model`` a family name of
+    :data:`FAMILY_DEFAULTS`, ``given`` the options the user set (None = not set); an option the
+    family does not take -> InputError naming it."""
+    if model not in FAMILY_DEFAULTS:
+        raise InputError(f"option `model` must be 'auto' or one of {', '.join(FAMILY_DEFAULTS)}, got {model!r}")
+    config = dict(FAMILY_DEFAULTS[model])
+    for k, v in given.items():
+        if v is None:
+            continue
+        if k not in config:
+            takes = ", ".join(f"`{c}`" for c in config)
+            raise InputError(f"option `{k}` does not apply to the {model} model (it takes {takes})")
+        config[k] = v
+    return model, config
+
+
+def model_template(obs, family, config, scale):
+    """The model to fit: ``family`` with ``config``, centre at the image centre, normalisation
+    ``scale`` px ("auto" = half the image diagonal, a fixed image-based scale until a focal length
+    is known), zero coefficients."""
     w, h = obs.image_size
     if scale is None or scale == "auto":
-        scale = float(np.hypot(w, h)) / 2  # fixed image-based scale until a focal length is known
+        scale = float(np.hypot(w, h)) / 2
     try:
         scale = float(scale)
     except (TypeError, ValueError):
@@ -30,50 +57,80 @@ def model_template(obs, model, radial, tangential, prism, scale):
     if not (np.isfinite(scale) and scale > 0):
         raise InputError(f"option `scale` must be positive, got {scale!r}")
     centre = ((w - 1) / 2.0, (h - 1) / 2.0)
-    return make_model("polynomial", centre=centre, scale=scale, radial=radial, tangential=tangential,
-                      prism=prism)
+    return make_model(family, centre=centre, scale=scale, **config)
 
 
 def initial_model(q_views, p2, template: DistortionModel, *, rounds=2):
     """Closed-form start: alternate per-view homographies (linear DLT) fitted to the current
-    undistorted corners and eq. 15 on the pairs (observed, H_j p), centre at the image centre."""
-    m = template
+    undistorted corners and the family's linear fit (eq. 15 for the paper's polynomial) on the
+    pairs (observed, H_j p), centre at the template's. A family whose linear fit leaves an observed
+    corner outside its domain (a rational model's pole, a fisheye's 90 degrees) starts instead
+    from the ideal corners of a polynomial start (radial 3). Returns the model and the homographies."""
     q_d = np.stack(q_views)
     flat = q_d.reshape(-1, 2)
+    seen = np.all(np.isfinite(flat), 1)
+    m = template
     Hs = fit_homographies_dlt(p2, q_d)
     for _ in range(rounds):
         q_p = np.concatenate([apply_homography(H, p2) for H in Hs])
         m = fit_closed_form(flat, q_p, m)
-        Hs = fit_homographies_dlt(p2, m.undistort(flat).reshape(q_d.shape))
+        u = m.undistort(flat)
+        if not np.all(np.isfinite(u[seen])):
+            if isinstance(template, PolynomialModel):
+                raise EstimationError("the closed-form start cannot undistort every corner")
+            anchor, Hs = initial_model(q_views, p2, make_model("polynomial", centre=template.centre,
+                                                               scale=template.scale, radial=3, tangential=True))
+            m = fit_closed_form(flat[seen], anchor.undistort(flat[seen]), template)
+            u = m.undistort(flat)
+            if not np.all(np.isfinite(u[seen])):
+                raise EstimationError(f"the {template.name} model cannot undistort every corner from its start "
+                                      f"(a corner beyond its field of view)")
+        Hs = fit_homographies_dlt(p2, u.reshape(q_d.shape))
     return m, list(Hs)
 
 
-def finish(obs, model, method, options, diagnostics, t0, *, homographies=None, refine=None, loss="linear",
-            f_scale=1.0, fix_centre=False, centre_prior=None, centre_sigma=None):
-    """Zhang on the undistorted corners (closed form from the fitted homographies when given, else
-    from their DLT homographies; then ML on the ideal pixels), optional full refinement, then the
-    Calibration."""
+def pinhole_start(obs, model, homographies=None, *, ml_iterations=0):
+    """Zhang on the corners undistorted by ``model``: the closed form from ``homographies`` (board ->
+    ideal px per view) when given, else from the DLT homographies of the undistorted corners;
+    then ``ml_iterations`` of ML on the ideal pixels (0: the closed form only, as the start of the
+    full refinement). A failed or non-positive K -> EstimationError."""
     p3 = obs.board.object_points()
     q_ideal = [model.undistort(v.corners) for v in obs.views]
-    # before the full refinement Zhang's closed form is start enough (its own ML step would only
-    # be redone there: same optimum, 8 % faster)
-    pin = calibrate_from_homographies(q_ideal, p3, homographies, obs.image_size,
-                                      max_iter=0 if refine == "full" else 50)
-    K, rvecs, tvecs = pin.K, pin.rvecs, pin.tvecs
+    pin = calibrate_from_homographies(q_ideal, p3, homographies, obs.image_size, max_iter=ml_iterations)
+    K = pin.K
     if not (np.all(np.isfinite(K)) and K[0, 0] > 0 and K[1, 1] > 0 and np.all(np.isfinite(model.coeffs))):
-        raise EstimationError(f"{method}: the pinhole calibration on the undistorted corners failed "
-                              f"(fx={K[0, 0]:.4g}, fy={K[1, 1]:.4g}); the distortion estimate is unusable")
-    diagnostics["pinhole_rms_px"] = pin.rms
-    if refine == "full":
-        from .refine import refine_full
-        q_views = [v.corners for v in obs.views]
-        rf = refine_full(q_views, p3, model, K, rvecs, tvecs, image_size=obs.image_size, loss=loss, f_scale=f_scale,
-                         fix_centre=fix_centre, centre_prior=centre_prior, centre_sigma=centre_sigma)
-        model, K, rvecs, tvecs = rf.model, rf.K, rf.rvecs, rf.tvecs
-        record_refinement(diagnostics, rf, obs, fix_centre)
+        raise EstimationError(f"the pinhole calibration on the undistorted corners failed (fx={K[0, 0]:.4g}, "
+                              f"fy={K[1, 1]:.4g}); the distortion estimate is unusable")
+    return pin
+
+
+def refine(obs, model, K, rvecs, tvecs, *, loss="linear", f_scale=1.0, fix_centre=False, centre_sigma=None,
+           max_iter=100):
+    """The full ML refinement (:func:`lenscal.methods.refine.refine_full`) of ``model``, K and the
+    poses on ``obs``, the distortion centre under the prior of ``centre_sigma`` px about the
+    principal point (None: no prior), its weight following the fit's own noise."""
+    from .refine import refine_full
+    prior = None if (fix_centre or centre_sigma is None) else (model.centre, 0.0)
+    return refine_full([v.corners for v in obs.views], obs.board.object_points(), model, K, rvecs, tvecs,
+                       image_size=obs.image_size, loss=loss, f_scale=f_scale, fix_centre=fix_centre,
+                       centre_prior=prior, centre_sigma=centre_sigma, max_iter=max_iter)
+
+
+def fit_full(obs, template, **refine_options):
+    """``template`` fitted on ``obs`` from scratch: the closed-form start (:func:`initial_model`),
+    Zhang's closed form, then :func:`refine`. Returns ``(FullRefinement, closed-form model)``."""
+    p2 = obs.board.object_points()[:, :2]
+    m0, H0 = initial_model([v.corners for v in obs.views], p2, template)
+    pin = pinhole_start(obs, m0, H0)
+    return refine(obs, m0, pin.K, pin.rvecs, pin.tvecs, **refine_options), m0
+
+
+def finish(obs, model, K, rvecs, tvecs, method, options, diagnostics, t0) -> Calibration:
+    """The Calibration: the polynomial's coefficients re-expressed on the focal length (its
+    uncertainty with them), the poses by view name, the seconds spent."""
     if isinstance(model, PolynomialModel) and model.scale[0] == model.scale[1]:
         old = model
-        model = model.rescaled(float(np.sqrt(K[0, 0] * K[1, 1])))  # coefficients on the focal length
+        model = model.rescaled(float(np.sqrt(K[0, 0] * K[1, 1])))
         for u in (diagnostics.get("distortion_fit", {}).get("uncertainty"),
                   diagnostics.get("refine", {}).get("uncertainty")):
             if u is not None:

@@ -14,7 +14,11 @@ import numpy as np
 from ..calibration import Calibration
 from ..errors import InputError
 from ..observations import Observations
-from .common import finish, fit_summary, initial_model, model_template
+from .._checks import check_int
+from ..models.one_to_one import check_one_to_one
+from .common import (finish, fit_full, fit_summary, initial_model, model_config, model_template, pinhole_start,
+                     record_refinement)
+from .select import check_support, describe, select_model
 from .fit import fit_homography_constrained, theta_uncertainty
 from .validate import method_entry
 
@@ -22,37 +26,50 @@ __all__ = ["hmldc"]
 
 
 @method_entry
-def hmldc(obs: Observations, *, model="polynomial", radial=2, tangential=True, prism=False,
+def hmldc(obs: Observations, *, model="auto", radial=None, tangential=None, prism=None, num=None, den=None,
           fix_centre=False, centre_sigma="auto", scale="auto", refine="full", loss="linear", f_scale=1.0,
           max_iter=200) -> Calibration:
     """Homography-constrained metric lens-distortion calibration (the default method).
 
-    Stages: closed-form start (:func:`initial_model`: per-view homographies and eq. 15, centre at
-    the image centre). With ``refine="none"``: the joint ML fit of the coefficients and one
-    homography per view in the distorted image, first with the centre fixed, then (unless
-    ``fix_centre``) with the centre free under a Gaussian prior of ``centre_sigma`` px about the
-    image centre ("auto" = 2 % of the image diagonal, 16 px at 640x480; None = no prior, pure ML),
-    weighted by the noise of the fixed-centre fit; then Zhang on the undistorted corners.
-    With ``refine="full"`` (default): Zhang on the closed-form undistorted corners, then the joint
-    ML refinement of K, poses and distortion with its own centre (:func:`lenscal.methods.refine.refine_full`),
-    the prior about the principal point, its weight following the fit's own noise (so it vanishes
-    on noise-free data). A shared K and 6-DOF poses constrain the ideal image more than free
-    homographies; on held-out views of the paper's simulation it is better at every level and
-    noise tried (see the README), and the homography stage before it would only be a start: the
-    refinement reaches the same optimum from the closed form (equal or lower cost, tested).
+    The distortion first, from the board's metric structure: the closed-form start (per-view
+    homographies alternated with the family's linear fit, eq. 15 for the paper's polynomial),
+    Zhang on the undistorted corners, then (``refine="full"``) the joint ML refinement of K, the
+    poses and the distortion with its own centre in the distorted image; the centre under a
+    Gaussian prior about the principal point whose weight follows the fit's own noise. With
+    ``refine="none"`` the distortion stays in isolation: fitted jointly with one free homography
+    per view, then Zhang. See ``docs/hmldc.md``.
 
-    Options: ``radial`` 0-6, ``tangential``, ``prism``, ``fix_centre``, ``centre_sigma``, ``scale``
-    (normalisation px during the fit, "auto" = half-diagonal; the result is re-expressed on the
-    focal length), ``refine`` "full" (default) or "none", robust ``loss`` ("linear", "huber", "cauchy") with
-    ``f_scale`` px, ``max_iter``.
+    Parameters
+    ----------
+    model : str
+        ``"auto"`` (default): the model chosen from the data among the polynomial, rational and
+        fisheye families by cross-validated held-out error (:mod:`lenscal.methods.select`);
+        ``"polynomial"``, ``"rational"``, ``"fisheye"``: that family, forced.
+    radial, tangential, prism, num, den : optional
+        The family's configuration; setting any forces the model (the polynomial, or the rational
+        family with ``num``/``den``), the others keep the family's defaults (polynomial: radial 2
+        with tangential, as the paper). ``radial`` 0-6 (polynomial) or 0-4 (fisheye).
+    fix_centre : bool
+        The distortion centre fixed at the image centre.
+    centre_sigma : float, "auto" or None
+        Std of the centre's prior, px ("auto" = 2 % of the image diagonal; None = pure ML).
+    scale : float or "auto"
+        Normalisation px during the fit ("auto" = half the diagonal; a polynomial result is
+        re-expressed on the focal length).
+    refine : "full" or "none"
+        ``"none"`` with ``model="auto"`` fits the paper's polynomial (no selection).
+    loss, f_scale : str, float
+        Robust loss ("linear", "huber", "cauchy") on corner residuals and its scale, px.
+    max_iter : int
+        Iteration limit of every LM stage.
     """
     t0 = time.perf_counter()
-    options = dict(model=model, radial=radial, tangential=tangential, prism=prism, fix_centre=fix_centre,
-                   centre_sigma=centre_sigma, scale=scale, refine=refine, loss=loss, f_scale=f_scale,
-                   max_iter=max_iter)
+    options = dict(model=model, radial=radial, tangential=tangential, prism=prism, num=num, den=den,
+                   fix_centre=fix_centre, centre_sigma=centre_sigma, scale=scale, refine=refine, loss=loss,
+                   f_scale=f_scale, max_iter=max_iter)
     if refine not in ("none", "full", None):
         raise InputError(f"option `refine` must be 'none' or 'full', got {refine!r}")
-    template = model_template(obs, model, radial, tangential, prism, scale)
+    check_int(max_iter, "option `max_iter`", 1)
     w, h = obs.image_size
     if centre_sigma == "auto":
         centre_sigma = 0.02 * float(np.hypot(w, h))
@@ -64,20 +81,51 @@ def hmldc(obs: Observations, *, model="polynomial", radial=2, tangential=True, p
                              f"got {centre_sigma!r}") from None
         if not (np.isfinite(centre_sigma) and centre_sigma > 0):
             raise InputError(f"option `centre_sigma` must be positive, got {centre_sigma!r}")
+    given = dict(radial=radial, tangential=tangential, prism=prism, num=num, den=den)
+    auto = model == "auto" and all(v is None for v in given.values()) and refine == "full"
+    if not auto:
+        family = model if model != "auto" else ("rational" if (num is not None or den is not None) else "polynomial")
+        family, config = model_config(family, given)
+        template = model_template(obs, family, config, scale)
+    if refine == "none":
+        return _homography_constrained(obs, template, options, t0, fix_centre=fix_centre, centre_sigma=centre_sigma,
+                                       loss=loss, f_scale=f_scale, max_iter=max_iter)
+    ro = dict(loss=loss, f_scale=f_scale, fix_centre=fix_centre, centre_sigma=centre_sigma, max_iter=max_iter)
+    diag = {"stages": {}, "distortion_fit": {"stage": "refine", "centre_sigma_px": centre_sigma,
+                                             "scale_during_fit": None}}
+    observed = obs.corners().reshape(-1, 2)
+    if auto:
+        sel = select_model(obs, scale=scale, refine_options=ro)
+        rf = sel.refinement
+        diag["model_selection"] = sel.table(sum(v.count for v in obs.views))
+        one = sel.chosen.one_to_one
+        warnings = list(sel.notes)
+    else:
+        rf, m0 = fit_full(obs, template, **ro)
+        diag["initial"] = m0.params()
+        one = check_one_to_one(rf.model, obs.image_size, observed=observed)
+        warnings = [] if one.ok else [f"the {describe(family, config)} model is not one-to-one over the image: "
+                                      f"{one.reason}; undistorted images and points there are wrong"]
+        support = check_support(obs, rf, family, config)
+        if support:
+            warnings.append(support)
+    diag["one_to_one"] = one.to_dict()
+    diag["distortion_fit"]["scale_during_fit"] = float(rf.model.scale[0])
+    if warnings:
+        diag["warnings"] = warnings
+    record_refinement(diag, rf, obs, fix_centre)
+    return finish(obs, rf.model, rf.K, rf.rvecs, rf.tvecs, "hmldc", options, diag, t0)
+
+
+def _homography_constrained(obs, template, options, t0, *, fix_centre, centre_sigma, loss, f_scale, max_iter):
+    """``refine="none"``: the distortion in isolation, fitted jointly with one free homography per
+    view in the distorted image, first with the centre fixed, then (unless ``fix_centre``) free
+    under the prior of ``centre_sigma`` px about the image centre, weighted by the fixed-centre
+    fit's noise; then Zhang on the undistorted corners."""
     p2 = obs.board.object_points()[:, :2]
     q_views = [v.corners for v in obs.views]
     m0, H0 = initial_model(q_views, p2, template)
     n_obs = 2 * sum(v.count for v in obs.views)
-    if refine == "full":
-        # the full refinement estimates everything jointly, the centre under a prior about the
-        # principal point that follows the fit's own noise; a homography-constrained fit first
-        # would only give it a start, and the closed form + Zhang is start enough (same optimum)
-        prior = None if (fix_centre or centre_sigma is None) else (template.centre, 0.0)
-        diag = {"initial": m0.params(), "stages": {},
-                "distortion_fit": {"stage": "refine", "centre_sigma_px": centre_sigma,
-                                   "scale_during_fit": float(template.scale[0])}}
-        return finish(obs, m0, "hmldc", options, diag, t0, homographies=H0, refine="full", loss=loss,
-                       f_scale=f_scale, fix_centre=fix_centre, centre_prior=prior, centre_sigma=centre_sigma)
     common = dict(image_size=obs.image_size, loss=loss, f_scale=f_scale, max_iter=max_iter)
     fit = fit_homography_constrained(q_views, p2, m0, H0, fix_centre=True, **common)
     stages = {"fixed_centre": fit_summary(fit)}
@@ -109,4 +157,6 @@ def hmldc(obs: Observations, *, model="polynomial", radial=2, tangential=True, p
             "stages": stages, "initial": m0.params()}
     if not fit.lm.success:
         diag["warnings"] = [f"distortion fit did not converge: {fit.lm.message}"]
-    return finish(obs, m, "hmldc", options, diag, t0, homographies=fit.homographies)
+    pin = pinhole_start(obs, m, fit.homographies, ml_iterations=50)
+    diag["pinhole_rms_px"] = pin.rms
+    return finish(obs, m, pin.K, pin.rvecs, pin.tvecs, "hmldc", options, diag, t0)

@@ -10,7 +10,8 @@ import numpy as np
 
 from ..calibration import Calibration
 from ..observations import Observations
-from .common import finish, model_template
+from ..errors import InputError
+from .common import finish, model_config, model_template, pinhole_start
 from .fit import fit_closed_form, fit_pairs
 from .validate import method_entry
 
@@ -30,7 +31,10 @@ def mldc(obs: Observations, *, model="polynomial", radial=2, tangential=True, pr
     options = dict(model=model, radial=radial, tangential=tangential, prism=prism, fix_centre=fix_centre,
                    scale=scale, max_iter=max_iter, correction_max_iter=correction_max_iter,
                    correction_max_move=correction_max_move)
-    template = model_template(obs, model, radial, tangential, prism, scale)
+    if model != "polynomial":
+        raise InputError(f"mldc fits the paper's polynomial model; got model={model!r}")
+    template = model_template(obs, *model_config("polynomial", dict(radial=radial, tangential=tangential, prism=prism)),
+                              scale)
     q_d, q_p, steps = [], [], {}
     for v in obs.views:
         c = correct_points(v.corners, obs.board, max_iter=correction_max_iter, max_move=correction_max_move)
@@ -53,4 +57,6 @@ def mldc(obs: Observations, *, model="polynomial", radial=2, tangential=True, pr
     if stopped:
         diag["warnings"].append(f"eq. 12 stopped by its corner-motion rule in {len(stopped)} of {len(steps)} views "
                                 f"({', '.join(stopped)}): their corners were wandering along eq. 12's flat valley")
-    return finish(obs, m, "mldc", options, diag, t0)
+    pin = pinhole_start(obs, m, ml_iterations=50)
+    diag["pinhole_rms_px"] = pin.rms
+    return finish(obs, m, pin.K, pin.rvecs, pin.tvecs, "mldc", options, diag, t0)

@@ -121,6 +121,9 @@ class _PaddedProblem:
         # dr/dtheta = -W dU/dtheta at q_obs + r, written straight into G when every theta is free,
         # then the internal parameters' Jacobian
         _, _, dU = m.forward_xy(self.qx + r[:, 0], self.qy + r[:, 1], 2, values=False)
+        if not np.all(np.isfinite(dU)):  # q_obs + r beyond a model's domain (near its 90-degree edge)
+            _, _, dU0 = m.forward_xy(self.qx, self.qy, 2, values=False)
+            dU = np.where(np.isfinite(dU), dU, dU0)
         Gi = G[:, 4:]
         Gt = Gi if nf == nth else np.empty((V, nth, 2, n))
         for c, (wa, wb) in enumerate(((w00, w01), (w10, w11))):
@@ -286,13 +289,23 @@ def refine_full(q_views, p_board, model: DistortionModel, K, rvecs, tvecs, *, im
             full[-2:, 2:4] = -cache["w"] * np.eye(2)
         return r, full
 
+    def outside(jac):
+        """The residual where the model cannot be evaluated at every corner (a trial step beyond its
+        domain: rejected by the LM); at an accepted point it is an error."""
+        if jac:
+            raise EstimationError("the distortion model cannot be evaluated at every corner (a corner beyond the "
+                                  "model's field of view, or non-finite parameters)")
+        return np.full(2 * N + 2 * (with_barrier + with_prior), np.inf)
+
     def residual_first_order(x, jac):
+        if not np.all(np.isfinite(x)):
+            return outside(jac)
         Kx, theta, poses = unpack(x)
         if cache["x"] is None or not np.array_equal(x, cache["x"]):
             m = model.with_theta(theta)
             tr = prob.transfer(m)
             if tr is None:
-                return np.full(2 * N + 2 * (with_barrier + with_prior), np.inf)
+                return outside(jac)
             st = prob.project(Kx, poses[:, :3], poses[:, 3:], tr)
             cache.update(x=x.copy(), m=m, tr=tr, st=st, r=prob.compact(st["r"]))
         if jac and with_prior and centre_sigma is not None:  # the prior follows the fit's noise
@@ -304,13 +317,15 @@ def refine_full(q_views, p_board, model: DistortionModel, K, rvecs, tvecs, *, im
         return r, prob.jacobian(Kx, poses[:, :3], cache["m"], theta_jac(x[4:4 + nf]), cache["tr"], cache["st"], E)
 
     def residual_exact(x, jac):
+        if not np.all(np.isfinite(x)):
+            return outside(jac)
         Kx, theta, poses = unpack(x)
         q_p, dpose, dk = project_views(p_all, starts // 2, Kx, poses[:, :3], poses[:, 3:], jacobian=jac)
         if cache["x"] is None or not np.array_equal(x, cache["x"]):  # else: the trial just taken
             tr = _ExactTransfer(model.with_theta(theta), q_obs, cache["q_d"])
             res2 = tr.residual(q_p)
             if res2 is None:
-                return np.full(2 * N + 2 * (with_barrier + with_prior), np.inf)
+                return outside(jac)
             cache.update(x=x.copy(), tr=tr, r=res2)
         tr = cache["tr"]
         if jac and with_prior and centre_sigma is not None:  # the prior follows the fit's noise

@@ -54,7 +54,8 @@ def invert(forward, target, q0=None, *, tol=1e-10, max_iter=60) -> InverseResult
     step when it lowers its residual, else the step is quartered (up to 15 times, down to 2^-30 of
     the Newton step; each try is one evaluation on the points that need it); a point whose
     residual cannot be lowered is given up. A point converges when its residual is below ``tol``
-    pixels at a root where ``forward`` preserves orientation (det and trace of its Jacobian > 0; a
+    pixels (times the stretch of ``forward`` over 10 where it exceeds 10) at a root where
+    ``forward`` preserves orientation (det and trace of its Jacobian > 0; a
     root beyond a fold of a distortion model is spurious); the others are reported (``converged``
     False, NaN), never silently returned.
     """
@@ -70,7 +71,11 @@ def invert(forward, target, q0=None, *, tol=1e-10, max_iter=60) -> InverseResult
         r = f - t[idx]
         err = np.hypot(r[:, 0], r[:, 1])
         while idx.size:
-            done = err < tol
+            # converged: the residual below tol, relaxed where forward stretches by more than 10x
+            # (near a fisheye's 90 degrees dF/dq reaches 1e5: there the residual cannot reach tol in
+            # floating point, while the point itself is within tol / 10 of the root)
+            stretch = np.max(np.abs(J).reshape(len(J), 4), axis=1)
+            done = err < tol * np.maximum(1.0, stretch / 10)
             if done.any():
                 # a root where forward is not orientation-preserving lies beyond a fold: not a solution
                 conv[idx[done & _orientation_preserving(J)]] = True

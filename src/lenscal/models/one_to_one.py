@@ -4,8 +4,9 @@ Checked on a dense grid of the whole image (pixel centres, borders included, abo
 
 - **domain**: points where the undistortion is undefined by the model's own rule (a fisheye model
   beyond 90 degrees from its axis, a rational model beyond the first root of its denominator: the
-  ray would have to reach the plane at infinity) are *outside the field of view*: reported as a
-  fraction of the image, never silently mapped. No observed corner may lie there.
+  ray would have to reach the plane at infinity), or maps them farther than 5 image diagonals from
+  the image centre (a ray within a few degrees of 90), are *outside the field of view*: reported as
+  a fraction of the image, never silently mapped. No observed corner may lie there.
 - **no fold**: the Jacobian determinant of the undistortion is positive at every grid point
   inside the domain (a fold is where it changes sign: two distorted pixels mapping to one ideal
   pixel), and its trace too (the map keeps the orientation of the image);
@@ -24,6 +25,7 @@ import numpy as np
 __all__ = ["OneToOne", "check_one_to_one", "image_region"]
 
 GRID_POINTS = 80_000
+FAR = 5.0
 ROUNDTRIP_POINTS = 4_000
 
 
@@ -103,7 +105,10 @@ def check_one_to_one(model, image_size, *, observed=None, tol=1e-6, n_points=GRI
     probe = ((iu % k == 0) & (iv % k == 0)) | (U == 0) | (V == 0) | (U == w - 1) | (V == h - 1)
     if model.closed_form == "undistort":
         (ux, uy), (a, b, c, d), _ = model.forward_xy(U, V, 1)
-        inside = np.isfinite(ux) & np.isfinite(uy)
+        # an ideal point farther than FAR x the image diagonal from the image centre is a ray within
+        # a few degrees of 90: no undistorted image can hold it; it counts as outside the field of view
+        far = FAR * float(np.hypot(w, h))
+        inside = np.isfinite(ux) & np.isfinite(uy) & (np.hypot(ux - (w - 1) / 2, uy - (h - 1) / 2) < far)
         det, trace = a * d - b * c, a + d
         fold = inside & ~((det > 0) & (trace > 0))
         good = inside & ~fold

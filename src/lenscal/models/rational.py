@@ -9,13 +9,14 @@ prism ``s1 (r^2, 0) + s2 (0, r^2)`` terms (options ``tangential``, ``prism``), i
 normalised coordinates like the polynomial model's. ``x`` is dimensionless (pixels over the scale
 ``S``), so are all coefficients; ``c`` is the centre in pixels. ``num=0, den=1`` is the division
 model ``x / (1 + b1 r^2)``; ``num=k, den=0`` is the polynomial model with radial ``k``. Zero
-coefficients are the identity. Valid where ``D > 0`` (the map has a pole where ``D = 0``).
+coefficients are the identity. Valid inside the first root of ``D`` (where the ideal radius goes to
+infinity: the ray reaches 90 degrees); beyond it the map is NaN, outside the field of view.
 """
 from __future__ import annotations
 
 import numpy as np
 
-from .._checks import check_flag, check_int
+from .._checks import check_flag, check_int, check_points
 from ..estimation.linalg import least_squares
 from ._component import ComponentMajorModel, horner, tangential_prism_xy
 
@@ -50,6 +51,52 @@ class RationalModel(ComponentMajorModel):
         return (tuple(f"a{i + 1}" for i in range(c["num"])) + tuple(f"b{i + 1}" for i in range(c["den"]))
                 + (("p1", "p2") if c["tangential"] else ()) + (("s1", "s2") if c["prism"] else ()))
 
+    @property
+    def pole_r2(self) -> float:
+        """``r^2`` of the first root of the denominator (the model's field of view ends there: the
+        ideal radius goes to infinity), inf when D has no positive root."""
+        b = self.coeffs[self.config["num"]:self.config["num"] + self.config["den"]]
+        if not len(b) or not np.any(b):
+            return np.inf
+        roots = np.roots(np.concatenate([b[::-1], [1.0]]))
+        real = roots.real[(np.abs(roots.imag) <= 1e-12 * np.maximum(1.0, np.abs(roots))) & (roots.real > 0)]
+        return float(real.min()) if real.size else np.inf
+
+    def inverse_info(self, target, q0=None, **kw):
+        """The distort direction by Newton (see :func:`~lenscal.models.base.invert`), started by
+        default at the radial inverse (tangential and prism terms ignored): the distorted radius
+        ``r`` with ``r N(r^2)/D(r^2) = r_p`` inside the denominator's first root, by bisection, so
+        the start lies in the model's domain even where the ideal point is far out."""
+        if q0 is None:
+            q0 = self._radial_start(check_points(target, "target"))
+        return super().inverse_info(target, q0, **kw)
+
+    def _radial_start(self, t, steps=60):
+        S, c = self.scale, self.centre
+        xp = (t - c) / S
+        rp = np.hypot(xp[:, 0], xp[:, 1])
+        a, b, _, _ = self._split()
+        hi_r2 = self.pole_r2
+        hi = np.full(len(rp), np.sqrt(hi_r2) * (1 - 1e-9) if np.isfinite(hi_r2) else 1.0)
+        if not np.isfinite(hi_r2):  # no pole: widen the bracket until it holds the ideal radius
+            for _ in range(60):
+                N, _ = horner(a, hi * hi)
+                D, _ = horner(b, hi * hi)
+                short = np.isfinite(rp) & (hi * N / D < rp)
+                if not short.any():
+                    break
+                hi = np.where(short, 2 * hi, hi)
+        lo = np.zeros(len(rp))
+        for _ in range(steps):
+            mid = 0.5 * (lo + hi)
+            N, _ = horner(a, mid * mid)
+            D, _ = horner(b, mid * mid)
+            below = mid * N / D < rp
+            lo, hi = np.where(below, mid, lo), np.where(below, hi, mid)
+        r = 0.5 * (lo + hi)
+        scale = np.where(rp > 0, r / np.where(rp > 0, rp, 1.0), 1.0)
+        return c + S * xp * scale[:, None]
+
     def _split(self):
         c, k = self.config, self.coeffs
         na, nb = c["num"], c["den"]
@@ -58,7 +105,7 @@ class RationalModel(ComponentMajorModel):
         s = (k[-2], k[-1]) if c["prism"] else None
         return k[:na], k[na:j], p, s
 
-    def _parts_xy(self, X, Y, level, values=True):
+    def _parts_xy(self, X, Y, level, values=True, domain=True):
         """``g = x R - T - P`` with ``R = N/D``: ``dg/dx = R I + 2 R' x x^T - dT/dx``
         (``R' = dR/d(r^2) = (N' - R D')/D``), ``dg/da_i = x r^2i / D``, ``dg/db_i = -x R r^2i / D``,
         ``dg/d(p, s)`` = minus the tangential/prism basis."""
@@ -66,6 +113,8 @@ class RationalModel(ComponentMajorModel):
         s2 = X * X + Y * Y
         N, dN = horner(a, s2)
         D, dD = horner(b, s2)
+        if domain and len(b):  # beyond the first root of D the ray has passed 90 degrees: outside the domain
+            D = np.where(s2 < self.pole_r2, D, np.nan)
         R = N / D
         (Tx, Ty), JT, BT = tangential_prism_xy(X, Y, p, s, level)
         G = (X * R - Tx, Y * R - Ty) if values else None
@@ -102,7 +151,9 @@ class RationalModel(ComponentMajorModel):
         error in ``x_out``; the truth is a fixed point, reached linearly, slowly where N and D
         nearly share a factor). Then up to ``polish`` Gauss-Newton steps on ``|g(x_in) - x_out|``
         (accepted while they lower it): exact for noise-free pairs of the same family, tangential
-        included. The solution with the smallest ``|g(x_in) - x_out|`` is returned.
+        included. The solution with the smallest ``|g(x_in) - x_out|`` is returned, unless the
+        denominator's first root lies among the data (within 1.1 x their largest radius squared):
+        then the denominator's coefficients start at zero and the others come from the linear fit.
         """
         X, Y = x_in[:, 0], x_in[:, 1]
         U, V = x_out[:, 0], x_out[:, 1]
@@ -120,7 +171,7 @@ class RationalModel(ComponentMajorModel):
         j = na + nb
 
         def error(k):
-            (gx, gy), _, B = self.with_coeffs(k)._parts_xy(X, Y, 2)
+            (gx, gy), _, B = self.with_coeffs(k)._parts_xy(X, Y, 2, domain=False)
             return gx - U, gy - V, B
 
         Dp = np.ones(len(X))
@@ -132,7 +183,7 @@ class RationalModel(ComponentMajorModel):
             k = least_squares([Bx, By], [(U - X) * w, (V - Y) * w])
             ex, ey, _ = error(k)
             err = float(np.sum(ex * ex + ey * ey))
-            if err < best_err:
+            if best is None or err < best_err:
                 best, best_err = k, err
             D, _ = horner(k[na:j], s2)
             if not np.all(D > 0):
@@ -147,4 +198,12 @@ class RationalModel(ComponentMajorModel):
             if not err < best_err:
                 break
             k, ex, ey, B, best_err = cand, cx, cy, cB, err
+        r2_max = float(np.max(s2)) if len(s2) else 0.0
+        if not self.with_coeffs(k).pole_r2 > 1.1 * r2_max:
+            # the fit put the denominator's pole among the data (N and D nearly sharing a factor, a
+            # narrow lens): start from the denominator's zero instead, the rest linear (always valid)
+            free = np.r_[0:na, j:len(k)]
+            k = np.zeros(len(k))
+            if free.size:
+                k[free] = least_squares([Ax[:, free], Ay[:, free]], [U - X, V - Y])
         return k

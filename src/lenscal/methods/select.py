@@ -1,0 +1,487 @@
+"""Choosing the distortion model from the data (hmldc's default, ``model="auto"``).
+
+Candidates are the members of three families, each nested in its richest configuration:
+polynomial (radial 0-6, tangential, prism), rational (num 0-3 over den 1-3, tangential, prism)
+and fisheye (radial 0-4, tangential). Each candidate is scored by its **held-out reprojection
+error** in K-fold cross-validation over the views (folds interleaved: fold i = views i, i+K, ...):
+for every fold, the candidate's parameters fitted without the fold's views, and the fold's views
+re-posed with them, their residuals in the distorted image pooled over all folds.
+
+The folds are not refitted one by one. At a fitted member of a family, the normal equations of
+the family's richest model, every view's pose eliminated (:func:`lenscal.methods.refine.view_blocks`),
+give each candidate's fit without the fold's views and each held-out view's residual after its
+own pose step, to second order in the change of the parameters (one Gauss-Newton step on the
+global parameters: K, coefficients, centre; exact for a problem linear in them). The chosen
+candidate is then fitted in full from there and scored again at its own optimum, until the
+choice is stable. ``exact=True`` refits every candidate on every fold instead (slow; for
+checking the approximation).
+
+Parsimony: a local search along each family's ladder from its base member (the paper's radial 2
+with tangential terms for the polynomial), fitting each member it moves to. It moves to a richer
+neighbour (one radial coefficient more, the thin prism) only when that lowers the held-out error
+by more than ``K_SE`` standard errors of the per-view differences (the simpler model unless the
+richer one is better by more than its standard error), to a simpler one when that lowers it at
+all, and stops where no neighbour may be reached; the families' choices then compete the same way,
+the simpler first. Only candidates whose undistortion is one-to-one over the whole
+image (:func:`lenscal.models.one_to_one.check_one_to_one`) may be chosen. Fewer views than the folds
+need (4): the Bayesian information criterion on the training residuals instead, said so in the
+result.
+
+The rational and fisheye families are tried when the polynomial family needs radial order 3 or
+more, or none of its members is one-to-one (a wide lens); the paper's lenses stay polynomial.
+"""
+from __future__ import annotations
+
+import itertools
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ..errors import EstimationError
+from ..models import make_model
+from ..models.one_to_one import OneToOne, check_one_to_one
+from .common import fit_full, model_template, refine
+from .fit import _valley_parameterisation, fit_closed_form
+from .refine import view_blocks
+
+__all__ = ["select_model", "Selection", "ladder", "neighbours", "describe", "check_support", "RICHEST", "BASE_MEMBER",
+           "MIN_CV_VIEWS"]
+
+RICHEST = {"polynomial": {"radial": 6, "tangential": True, "prism": True},
+           "rational": {"num": 3, "den": 3, "tangential": True, "prism": True},
+           "fisheye": {"radial": 4, "tangential": True}}
+# the member of each family fitted from scratch (its closed form is well conditioned)
+BASE_MEMBER = {"polynomial": {"radial": 2, "tangential": True, "prism": False},
+               "rational": {"num": 1, "den": 2, "tangential": True, "prism": False},
+               "fisheye": {"radial": 3, "tangential": True}}
+MIN_CV_VIEWS = 4   # each training split keeps at least 3 views
+MAX_STEPS = 8     # refits along a family's ladder
+WIDE_RADIAL = 4    # a polynomial choice of this radial order or more tries the wide families
+K_SE = 1.0         # a richer model must lower the held-out error by this many standard errors
+
+
+def ladder(family) -> list[dict]:
+    """Every configuration of ``family`` scored, simplest first: the radial (numerator,
+    denominator) orders, the thin prism or not, always with the tangential terms (with the centre
+    free they cost nothing measurable where the lens has none, and a lens with some needs them:
+    the flat centre/tangential valley makes their need invisible to held-out errors), and the
+    polynomial's identity."""
+    if family == "polynomial":
+        return [{"radial": 0, "tangential": False, "prism": False}] + [
+            {"radial": r, "tangential": True, "prism": q} for r, q in itertools.product(range(1, 7), (False, True))]
+    if family == "rational":
+        return [{"num": a, "den": b, "tangential": True, "prism": q}
+                for a, b, q in itertools.product(range(4), range(1, 4), (False, True))]
+    if family == "fisheye":
+        return [{"radial": r, "tangential": True} for r in range(5)]
+    raise ValueError(f"no ladder for family {family!r}")
+
+
+def neighbours(family, config) -> list[dict]:
+    """The configurations one step from ``config`` in the family's ladder: one radial (numerator,
+    denominator) coefficient more or less, the thin prism added or removed."""
+    c = dict(config)
+    if family == "polynomial" and c["radial"] == 0:
+        return [{"radial": 1, "tangential": True, "prism": False}]
+    orders = {"polynomial": (("radial", 1, 6),), "rational": (("num", 0, 3), ("den", 1, 3)),
+              "fisheye": (("radial", 0, 4),)}[family]
+    out = []
+    for name, lo, hi in orders:
+        if c[name] < hi:
+            out.append(dict(c, **{name: c[name] + 1}))
+        if c[name] > lo:
+            out.append(dict(c, **{name: c[name] - 1}))
+    if "prism" in c:
+        out.append(dict(c, prism=not c["prism"]))
+    if family == "polynomial" and c["radial"] == 1 and not c["prism"]:
+        out.append({"radial": 0, "tangential": False, "prism": False})
+    return out
+
+
+def describe(family, config) -> str:
+    """A short name: "polynomial radial=3 tangential", "rational 1/2 tangential prism", "fisheye radial=3"."""
+    if family == "rational":
+        head = f"rational {config['num']}/{config['den']}"
+    else:
+        head = f"{family} radial={config['radial']}"
+    flags = [k for k in ("tangential", "prism") if config.get(k)]
+    return " ".join([head] + flags)
+
+
+@dataclass
+class Candidate:
+    family: str
+    config: dict
+    n_coeffs: int
+    heldout_sse: np.ndarray | None = None   # (V,) px^2, each view's held-out residual energy
+    train_sse: float | None = None          # px^2, on all views
+    model: object = None                     # its (linearised or fitted) model
+    fitted: object = None                    # FullRefinement when fitted in full
+    one_to_one: object = None                # OneToOne of the checked model
+    checked_dense: bool = False              # one_to_one is the dense check of the fitted model
+    start_K: np.ndarray | None = None        # its K, linearised (the start of its full fit)
+    note: str = ""
+
+    @property
+    def name(self):
+        return describe(self.family, self.config)
+
+    @property
+    def key(self):
+        return (self.family, tuple(sorted(self.config.items())))
+
+
+@dataclass
+class Selection:
+    """The outcome of :func:`select_model`: the chosen candidate's full refinement and the table."""
+
+    refinement: object
+    chosen: Candidate
+    candidates: list
+    criterion: str
+    notes: list = field(default_factory=list)
+
+    def table(self, n_corners) -> dict:
+        """JSON data for ``diagnostics["model_selection"]``: one row per candidate."""
+        rows = []
+        for c in self.candidates:
+            if c.heldout_sse is None and c.train_sse is None:
+                continue
+            row = {"model": c.name, "family": c.family, "config": dict(c.config), "coefficients": c.n_coeffs,
+                   "heldout_rms_px": None if c.heldout_sse is None else float(np.sqrt(c.heldout_sse.sum() / n_corners)),
+                   "train_rms_px": None if c.train_sse is None else float(np.sqrt(c.train_sse / n_corners)),
+                   "one_to_one": None if c.one_to_one is None else bool(c.one_to_one.ok),
+                   "fitted": c.fitted is not None, "chosen": c is self.chosen}
+            if c.one_to_one is not None and not c.one_to_one.ok:
+                row["rejected"] = c.one_to_one.reason
+            if c.note:
+                row["note"] = c.note
+            rows.append(row)
+        return {"criterion": self.criterion, "chosen": self.chosen.name, "family": self.chosen.family,
+                "config": dict(self.chosen.config), "candidates": rows, "notes": list(self.notes)}
+
+
+def _folds(V):
+    """Leave-one-view-out: the smallest change to the training set, so the second-order refits
+    are the most accurate (K-fold with K = V)."""
+    return np.arange(V), V
+
+
+def _embed(model, family):
+    """The richest model of ``family`` with ``model``'s coefficients (zeros elsewhere) and centre."""
+    rich = make_model(family, centre=model.centre, scale=model.scale, **RICHEST[family])
+    values = model.params()
+    return rich.with_coeffs([values.get(n, 0.0) for n in rich.param_names])
+
+
+def _prior_terms(names, x, weight):
+    """Normal matrix and gradient of the centre prior ``w (centre - principal point)``."""
+    ng = len(names)
+    A, b = np.zeros((ng, ng)), np.zeros(ng)
+    if not weight:
+        return A, b
+    for c, u in (("cx", "u0"), ("cy", "v0")):
+        row = np.zeros(ng)
+        row[names.index(u)], row[names.index(c)] = weight, -weight
+        r = weight * (x[names.index(u)] - x[names.index(c)])
+        A += np.outer(row, row)
+        b += row * r
+    return A, b
+
+
+def _score_family(obs, rf, family, fold_of, n_folds, with_cv):
+    """Every member of ``family``'s ladder scored at the refinement ``rf`` (a fitted member):
+    returns {key: Candidate}."""
+    rich = _embed(rf.model, family)
+    vb = view_blocks([v.corners for v in obs.views], obs.board.object_points(), rich, rf.K, rf.rvecs, rf.tvecs)
+    names = vb.names
+    K = rf.K
+    x = np.concatenate([[K[0, 0], K[1, 1], K[0, 2], K[1, 2]], rich.theta])
+    weight = (rf.diagnostics.get("centre_prior") or {}).get("weight") or 0.0
+    Ap, bp = _prior_terms(names, x, weight)
+    # the linear steps in the refinement's internal coordinates, where the flat centre/tangential
+    # valley is straight (removing views moves the centre far along it: in theta a curve)
+    P = len(rich.theta)
+    to_theta, theta_jac, from_theta = _valley_parameterisation(rich, np.arange(P))
+    x[4:] = from_theta(rich.theta)
+    T = np.eye(4 + P)
+    T[4:, 4:] = theta_jac(x[4:])
+    S_v = T.T @ vb.S @ T
+    b_v = vb.b @ T
+    Ap, bp = T.T @ Ap @ T, bp @ T
+    S_all, b_all = S_v.sum(0) + Ap, b_v.sum(0) + bp
+    if with_cv:
+        S_f = np.stack([S_all - S_v[fold_of == k].sum(0) for k in range(n_folds)])
+        b_f = np.stack([b_all - b_v[fold_of == k].sum(0) for k in range(n_folds)])
+    coeff_names = list(rich.param_names)
+    out = {}
+    for config in ladder(family):
+        probe = make_model(family, centre=rich.centre, scale=rich.scale, **config)
+        keep = set(probe.param_names)
+        free = np.array([i < 4 or n in ("u0", "v0") or n in keep for i, n in enumerate(names)])
+        fix = ~free
+        dx = np.zeros(len(x))
+        dx[fix] = -x[fix]
+        F = np.flatnonzero(free)
+
+        def solve(S, b):
+            d = np.sqrt(np.maximum(np.diagonal(S, axis1=-2, axis2=-1)[..., F], 1e-300))
+            A = S[..., F[:, None], F] / (d[..., :, None] * d[..., None, :])
+            rhs = -(b[..., F] + (S[..., F, :] @ dx if S.ndim == 2 else np.einsum("kij,j->ki", S[..., F, :], dx))) / d
+            try:
+                sol = np.linalg.solve(A, rhs[..., None])[..., 0] / d
+            except np.linalg.LinAlgError:
+                sol = np.linalg.lstsq(A, rhs, rcond=None)[0] / d if A.ndim == 2 else \
+                    np.stack([np.linalg.lstsq(a, r, rcond=None)[0] for a, r in zip(A, rhs)]) / d
+            D = np.broadcast_to(dx, sol.shape[:-1] + (len(x),)).copy()
+            D[..., F] = sol
+            return D
+
+        D_all = solve(S_all, b_all)
+        energy = vb.e + 2 * b_v @ D_all + np.einsum("i,vij,j->v", D_all, S_v, D_all)
+        prior_e = float(D_all @ Ap @ D_all + 2 * bp @ D_all)
+        cand = Candidate(family, config, len(probe.param_names), train_sse=max(float(energy.sum() + prior_e), 0.0))
+        if with_cv:
+            D_k = solve(S_f, b_f)[fold_of]  # (V, ng): each view's fold solution
+            cand.heldout_sse = np.maximum(vb.e + 2 * np.einsum("vi,vi->v", b_v, D_k)
+                                          + np.einsum("vi,vij,vj->v", D_k, S_v, D_k), 0.0)
+        theta = to_theta(x[4:] + D_all[4:])
+        values = dict(zip(coeff_names, theta[:-2]))
+        cand.model = probe.with_theta(np.concatenate([[values[n] for n in probe.param_names], theta[-2:]]))
+        cand.start_K = np.array([[x[0] + D_all[0], 0, x[2] + D_all[2]], [0, x[1] + D_all[1], x[3] + D_all[3]],
+                                 [0, 0, 1.0]])
+        out[cand.key] = cand
+    return out
+
+
+def _better(rich, simple, n_obs, with_cv, k_se=None):
+    """Is ``rich`` better than ``simple``: held-out error lower by more than ``k_se`` (default
+    :data:`K_SE`) standard errors of the per-view differences (cross-validation), or a lower BIC
+    (few views)?"""
+    k_se = K_SE if k_se is None else k_se
+    if with_cv:
+        d = rich.heldout_sse - simple.heldout_sse
+        se = np.sqrt(len(d)) * np.std(d, ddof=1) if len(d) > 1 else 0.0
+        return bool(d.sum() < -k_se * se)
+    n2 = 2 * n_obs
+
+    def bic(c):
+        return n2 * np.log(max(c.train_sse, 1e-300) / n2) + c.n_coeffs * np.log(n2)
+    return bool(bic(rich) < bic(simple))
+
+
+def _further(family, base, step):
+    """The member one step beyond ``step`` in the direction from ``base`` to it (None at the end)."""
+    nxt = dict(step)
+    for k, v in step.items():
+        if isinstance(v, bool) or v == base[k]:
+            continue
+        nxt[k] = v + (v - base[k])
+        if nxt[k] < 0 or nxt[k] > RICHEST[family][k]:
+            return None
+        return nxt
+    return None
+
+
+def _move_ok(to, cur, n_obs, with_cv):
+    """May the search move from ``cur`` to ``to``? To a richer member: it must be better by the
+    margin (:func:`_better`); to a simpler (or equally rich) one: it must be better at all."""
+    if to.n_coeffs > cur.n_coeffs:
+        return _better(to, cur, n_obs, with_cv)
+    return _better(to, cur, n_obs, with_cv, k_se=0.0)
+
+
+def _choose(cands, n_obs, with_cv):
+    """Among admissible candidates (e.g. each family's choice): the simplest, replaced by a richer
+    one (in order of coefficients) whenever that one is better (:func:`_better`)."""
+    order = sorted(cands, key=lambda c: (c.n_coeffs, c.heldout_sse.sum() if c.heldout_sse is not None else c.train_sse))
+    cur = order[0]
+    for c in order[1:]:
+        if _better(c, cur, n_obs, with_cv):
+            cur = c
+    return cur
+
+
+def _admissible(c, obs, observed):
+    """Is candidate ``c``'s model one-to-one over the whole image? A coarse check of its
+    linearised model, the dense check once it is fitted in full."""
+    dense = c.fitted is not None
+    if c.one_to_one is None or (dense and not c.checked_dense):
+        c.one_to_one = check_one_to_one(c.model, obs.image_size, observed=observed,
+                                        **({} if dense else {"n_points": 6000, "n_roundtrip": 300}))
+        c.checked_dense = dense
+    return c.one_to_one.ok
+
+
+_NOT_FITTED = OneToOne(ok=False, grid_step_px=0.0, n_points=0, outside_fraction=0.0, fold_fraction=0.0,
+                       max_roundtrip_px=float("inf"), region=None, reason="its full fit failed")
+
+
+def select_model(obs, *, scale="auto", refine_options=None, families=("polynomial", "rational", "fisheye"),
+                 base=None) -> Selection:
+    """Choose and fit the distortion model of ``obs`` (see the module docstring).
+
+    ``refine_options``: options of :func:`lenscal.methods.common.refine` (loss, centre prior,
+    iterations). ``base``: an already fitted polynomial member (``(config, FullRefinement)``), to
+    start from. Returns the :class:`Selection`; no admissible candidate -> EstimationError with
+    the reason per family.
+    """
+    refine_options = dict(refine_options or {})
+    V = len(obs)
+    n_obs = sum(v.count for v in obs.views)
+    with_cv = V >= MIN_CV_VIEWS
+    fold_of, n_folds = _folds(V)
+    notes = []
+    if with_cv:
+        criterion = (f"leave-one-view-out cross-validation ({n_folds} folds; held-out reprojection error, "
+                     f"second-order refits), forward selection along each family's ladder")
+    else:
+        criterion = "Bayesian information criterion on the training residuals"
+        notes.append(f"{V} views are too few for cross-validation (it needs {MIN_CV_VIEWS}): "
+                     f"the model was chosen by the Bayesian information criterion instead")
+    observed = obs.corners().reshape(-1, 2)
+    table = {}
+
+    def fit(family, config, start=None):
+        if start is None:
+            rf, _ = fit_full(obs, model_template(obs, family, config, scale), **refine_options)
+        else:
+            model, K, rvecs, tvecs = start
+            rf = refine(obs, model, K, rvecs, tvecs, **refine_options)
+        return rf
+
+    def start_from(family, config, anchor):
+        """A wide family's first member, fitted from the polynomial's ideal image (its closed form on
+        the pairs observed corner -> polynomial-undistorted corner, then the full refinement from the
+        polynomial's K and poses); from scratch when there is no polynomial fit or that fails."""
+        if anchor is not None:
+            q = observed[np.all(np.isfinite(observed), 1)]
+            template = make_model(family, centre=anchor.model.centre, scale=model_template(obs, family, config,
+                                                                                              scale).scale, **config)
+            try:
+                m0 = fit_closed_form(q, anchor.model.undistort(q), template)
+                return refine(obs, m0, anchor.K, anchor.rvecs, anchor.tvecs, **refine_options)
+            except EstimationError:
+                pass
+        return fit(family, config)
+
+    def run_family(family, config, rf):
+        """The family's choice, fitted in full (None: no admissible member): a local search along
+        its ladder from the fitted ``config``. At each fitted member every candidate is scored
+        (second order about it); the search moves to the best neighbour (:func:`neighbours`) that
+        is better (:func:`_better`), fits it in full from its estimate, and scores again there;
+        it stops where no neighbour is better."""
+        def key(cfg):
+            return (family, tuple(sorted(cfg.items())))
+        fulls = {key(config): rf}
+        own = {}  # each fitted member's score at its own fit (only the folds' refits linearised)
+        cur_key = key(config)
+        for _ in range(MAX_STEPS):
+            rf = fulls[cur_key]
+            scores = _score_family(obs, rf, family, fold_of, n_folds, with_cv)
+            for k, f in fulls.items():
+                if k in scores:
+                    scores[k].fitted, scores[k].model = f, f.model
+            table.update(scores)
+            cur = scores[cur_key]
+            here = _admissible(cur, obs, observed)
+            if here:
+                own[cur_key] = cur
+            # the neighbours; one that is not one-to-one is replaced by the next member in the same
+            # direction (a member may fold where the next does not)
+            moves = []
+            for c in neighbours(family, cur.config):
+                for _ in range(3):
+                    if key(c) not in scores:
+                        break
+                    if _admissible(scores[key(c)], obs, observed):
+                        moves.append(scores[key(c)])
+                        break
+                    c = _further(family, cur.config, c)
+                    if c is None:
+                        break
+            moves = [c for c in moves if not here or _move_ok(c, cur, n_obs, with_cv)]
+            moves.sort(key=lambda c: c.heldout_sse.sum() if with_cv else c.train_sse)
+            nxt = None
+            for c in moves:
+                if c.key in fulls:
+                    continue  # fitted before and left: no cycles
+                if not _admissible(c, obs, observed):
+                    continue
+                try:  # fit the neighbour in full from its second-order estimate
+                    rf_c = fit(family, c.config, start=(c.model, c.start_K, rf.rvecs, rf.tvecs))
+                except EstimationError as e:
+                    c.note = f"its full fit failed: {e}"
+                    c.one_to_one = _NOT_FITTED
+                    continue
+                c.fitted, c.model, c.one_to_one = rf_c, rf_c.model, None
+                if _admissible(c, obs, observed):
+                    nxt = c
+                    fulls[c.key] = rf_c
+                    break
+            if nxt is None:
+                break
+            cur_key = nxt.key
+        # the fitted members compared at their own fits (the search moved on second-order estimates)
+        return _choose(list(own.values()), n_obs, with_cv) if own else None
+
+    reasons = {}
+    chosen = {}
+    if "polynomial" in families:
+        config, rf = base if base is not None else (BASE_MEMBER["polynomial"], fit("polynomial", BASE_MEMBER["polynomial"]))
+        chosen["polynomial"] = run_family("polynomial", config, rf)
+    wide = [f for f in families if f != "polynomial"]
+    poly = chosen.get("polynomial")
+    if poly is not None and poly.config["radial"] < WIDE_RADIAL:
+        wide = []
+    anchor = poly.fitted if poly is not None else None
+    for family in wide:
+        try:
+            chosen[family] = run_family(family, BASE_MEMBER[family], start_from(family, BASE_MEMBER[family], anchor))
+        except EstimationError as e:
+            reasons[family] = f"its fit failed: {e}"
+            chosen[family] = None
+    for family, c in chosen.items():
+        if c is None and family not in reasons:
+            bad = [t for t in table.values() if t.family == family and t.one_to_one is not None and not t.one_to_one.ok]
+            reasons[family] = ("no member is one-to-one over the image" +
+                               (f" (e.g. {bad[0].name}: {bad[0].one_to_one.reason})" if bad else ""))
+    finalists = [c for c in chosen.values() if c is not None]
+    if not finalists:
+        raise EstimationError("no candidate model is valid: " + "; ".join(f"{f}: {r}" for f, r in reasons.items()))
+    pick = _choose(finalists, n_obs, with_cv)  # each finalist is fitted and one-to-one
+    for f, r in reasons.items():
+        notes.append(f"{f} family: {r}")
+    return Selection(refinement=pick.fitted, chosen=pick, candidates=list(table.values()), criterion=criterion,
+                     notes=notes)
+
+
+def check_support(obs, rf, family, config) -> str | None:
+    """For a forced model: a warning when its extra coefficients make held-out views worse, i.e. a
+    simpler member of the family nested in ``config`` predicts them better by more than the
+    standard error of the per-view differences (the data do not support them), else None."""
+    V = len(obs)
+    if V < MIN_CV_VIEWS:
+        return None
+    fold_of, n_folds = _folds(V)
+    try:
+        scores = _score_family(obs, rf, family, fold_of, n_folds, True)
+    except (EstimationError, np.linalg.LinAlgError):
+        return None
+    key = (family, tuple(sorted(make_model(family, centre=rf.model.centre, scale=rf.model.scale,
+                                           **config).config.items())))
+    if key not in scores:
+        return None
+    mine = scores[key]
+    nested = [c for c in scores.values() if set(c.model.param_names) < set(mine.model.param_names)]
+    if not nested:
+        return None
+    best = min(nested, key=lambda c: c.heldout_sse.sum())
+    d = mine.heldout_sse - best.heldout_sse
+    if not d.sum() > np.sqrt(V) * np.std(d, ddof=1):
+        return None
+    N = sum(v.count for v in obs.views)
+    rms = lambda c: float(np.sqrt(c.heldout_sse.sum() / N))  # noqa: E731
+    return (f"the data do not support all {mine.n_coeffs} coefficients of {describe(family, config)}: held-out "
+            f"views are predicted better by {best.name} ({best.n_coeffs}; held-out RMS {rms(best):.4f} vs "
+            f"{rms(mine):.4f} px, {n_folds}-fold cross-validation)")
