@@ -29,12 +29,12 @@ import numpy as np
 
 from ._io import dumps, write_atomic
 from .calibration import Calibration
-from .models import OpenCVModel
+from .models import KannalaBrandtModel, OpenCVModel
 from .errors import EstimationError, InputError
 from .methods.fit import fit_closed_form, fit_pairs
 
-__all__ = ["OpenCVConversion", "convert_to_opencv", "export_opencv", "export_ros", "export_json",
-           "write_export", "EXPORT_FORMATS"]
+__all__ = ["OpenCVConversion", "convert_to_opencv", "best_conversion", "boards_region", "export_opencv", "export_ros",
+           "export_json", "write_export", "EXPORT_FORMATS", "EXPORT_CANDIDATES", "ROS_MODELS"]
 
 EXPORT_FORMATS = ("opencv", "ros", "json")
 _N_OPENCV = (4, 5, 8, 12)
@@ -45,14 +45,19 @@ _WARN_PX = 0.1  # a conversion worse than this gets a WARNING line in the export
 class OpenCVConversion:
     """The OpenCV model closest to a calibration's distortion, with the conversion error.
 
-    ``model``: an :class:`~lenscal.models.base.OpenCVModel` about ``(cx, cy)`` with scale
+    ``model``: an :class:`~lenscal.models.OpenCVModel` (``cv2.calibrateCamera``'s model) or a
+    :class:`~lenscal.models.KannalaBrandtModel` (``cv2.fisheye``'s) about ``(cx, cy)`` with scale
     ``(fx, fy)`` of ``camera_matrix``; ``rms_px``/``max_px``: ``|D_cv(U(q)) - q|`` over every pixel
-    ``q`` of the captured image (distorted pixels); ``max_ideal_px``: ``max |U_cv(q) - U(q)|``
-    (ideal pixels); ``exact``: no fit was needed; ``pixels``: pixels measured; ``unsolved``: pixels
-    left out because a model could not be inverted there; ``fit``: the LM outcome (empty if exact).
+    ``q`` of the captured image where both models are defined (distorted pixels);
+    ``max_ideal_px``: ``max |U_cv(q) - U(q)|`` (ideal pixels); ``board_rms_px``/``board_max_px``:
+    the same distorted-image error over the pixels inside the training boards' hull (None when the
+    calibration holds no poses); ``region``: where the model was fitted ("boards": the boards'
+    hull, "image": the whole image); ``exact``: no fit was needed; ``pixels``: pixels measured;
+    ``unsolved``: pixels left out (a model undefined or not invertible there, e.g. beyond a
+    fisheye's field of view); ``fit``: the LM outcome (empty if exact).
     """
 
-    model: OpenCVModel
+    model: object
     camera_matrix: np.ndarray
     image_size: tuple[int, int]
     rms_px: float
@@ -62,6 +67,10 @@ class OpenCVConversion:
     pixels: int
     unsolved: int = 0
     fit: dict = field(default_factory=dict)
+    board_rms_px: float | None = None
+    board_max_px: float | None = None
+    board_pixels: int = 0
+    region: str = "image"
 
     @property
     def coefficients(self) -> np.ndarray:
@@ -69,19 +78,35 @@ class OpenCVConversion:
         return self.model.opencv_vector()
 
     @property
-    def n(self) -> int:
-        return self.model.config["n"]
+    def kind(self) -> str:
+        """"fisheye" for ``cv2.fisheye``'s model, "opencv" for ``cv2.calibrateCamera``'s."""
+        return "fisheye" if isinstance(self.model, KannalaBrandtModel) else "opencv"
+
+    @property
+    def n(self):
+        """The OpenCV model's coefficient count (4, 5, 8, 12), or "fisheye"."""
+        return "fisheye" if self.kind == "fisheye" else self.model.config["n"]
+
+    @property
+    def label(self) -> str:
+        return ("cv2.fisheye 4-coefficient" if self.kind == "fisheye"
+                else f"OpenCV {self.n}-coefficient")
 
     def error_dict(self) -> dict:
         return {"rms": self.rms_px, "max": self.max_px, "max_ideal": self.max_ideal_px, "exact": self.exact,
-                "pixels": self.pixels, "unsolved": self.unsolved}
+                "pixels": self.pixels, "unsolved": self.unsolved, "board_rms": self.board_rms_px,
+                "board_max": self.board_max_px, "board_pixels": self.board_pixels, "fitted_over": self.region}
 
     def describe(self) -> str:
         if self.exact:
             return "exact: the calibration's model is this OpenCV model"
-        return (f"OpenCV {self.n}-coefficient fit over the whole {self.image_size[0]}x{self.image_size[1]} image: "
-                f"distorted-image error rms {self.rms_px:.3g} px, max {self.max_px:.3g} px "
-                f"(ideal-image max {self.max_ideal_px:.3g} px)")
+        w, h = self.image_size
+        board = ("" if self.board_rms_px is None else
+                 f"inside the boards' hull rms {self.board_rms_px:.3g} px, max {self.board_max_px:.3g} px; ")
+        left = f"; {self.unsolved} pixels beyond a model's field of view left out" if self.unsolved else ""
+        return (f"{self.label} fit over the {'boards' if self.region == 'boards' else 'whole image'}: "
+                f"distorted-image error {board}over the whole {w}x{h} image rms {self.rms_px:.3g} px, "
+                f"max {self.max_px:.3g} px (ideal-image max {self.max_ideal_px:.3g} px){left}")
 
     def __repr__(self):
         return f"OpenCVConversion({self.describe()})"
@@ -103,13 +128,15 @@ def _camera_matrix(calib):
 
 
 def _check_n(n, allowed=_N_OPENCV, what="coefficients"):
+    if n == "fisheye" and "fisheye" in allowed:
+        return n
     if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or int(n) not in allowed:
         raise InputError(f"`{what}` must be one of {', '.join(map(str, allowed))}, got {n!r}")
     return int(n)
 
 
 def _matches_K(model, K):
-    """An OpenCVModel whose centre/scale are K's principal point/focal lengths (to 1e-12 relative)."""
+    """A model whose centre/scale are K's principal point/focal lengths (to 1e-12 relative)."""
     ref = np.array([K[0, 2], K[1, 2], K[0, 0], K[1, 1]])
     got = np.concatenate([model.centre, model.scale])
     return bool(np.allclose(got, ref, rtol=1e-12, atol=1e-9)) and abs(K[0, 1]) <= 1e-12 * K[0, 0]
@@ -123,26 +150,30 @@ def _pixel_grid(size, step=1.0):
     return np.column_stack([u.ravel(), v.ravel()])
 
 
-def _measure(calib, m, size, tol=1e-6, ideal=None):
-    """Conversion errors of OpenCV model ``m`` against ``calib`` at every pixel ``q`` of the image.
+def boards_region(calib):
+    """The convex hull (M, 2) of the training boards' corners (distorted px), re-created from the
+    calibration's poses, K and distortion; None when the calibration holds no poses."""
+    from .evaluation.field import training_corners_from_poses, training_region
+    corners = training_corners_from_poses(calib)
+    if corners is None or len(corners) < 3:
+        return None
+    try:
+        return training_region(corners)
+    except InputError:
+        return None
 
-    Distorted image: ``|D_cv(U(q)) - q|`` (both closed form). Ideal image: ``|U_cv(q) - U(q)|``
-    with ``U_cv`` from ``cv2.undistortPoints`` iterated to convergence (the very function users
-    will call), each result checked against ``D_cv``; points whose residual exceeds ``tol`` px are
-    re-solved by the shared damped Newton solver, which reports non-convergence.
-    """
-    q = _pixel_grid(size)
-    ideal = calib.undistort(q) if ideal is None else ideal
-    ok = np.all(np.isfinite(ideal), axis=1)
-    q, ideal = q[ok], ideal[ok]
-    if not len(q):
-        raise EstimationError("the calibration's model cannot undistort any pixel of the image")
-    r = m.forward(ideal) - q
-    d = np.hypot(r[:, 0], r[:, 1])
+
+def _undistort_cv(m, q, ideal, tol):
+    """``U_cv(q)`` of OpenCV model ``m`` (its converged inverse: ``cv2.undistortPoints`` or
+    ``cv2.fisheye.undistortPoints`` iterated, then the shared Newton solver where they miss
+    ``tol``), started or checked at ``ideal``; returns (points, converged mask)."""
     Kc = np.array([[m.scale[0], 0, m.centre[0]], [0, m.scale[1], m.centre[1]], [0, 0, 1.0]])
-    x = cv2.undistortPoints(q.reshape(-1, 1, 2), Kc, m.opencv_vector(), P=Kc,
-                            criteria=(cv2.TERM_CRITERIA_COUNT + cv2.TERM_CRITERIA_EPS, 100, 0.1 * tol)
-                            ).reshape(-1, 2)
+    crit = (cv2.TERM_CRITERIA_COUNT + cv2.TERM_CRITERIA_EPS, 100, 0.1 * tol)
+    if isinstance(m, KannalaBrandtModel):
+        x = cv2.fisheye.undistortPoints(q.reshape(-1, 1, 2), Kc, m.opencv_vector(), P=Kc, criteria=crit)
+    else:
+        x = cv2.undistortPoints(q.reshape(-1, 1, 2), Kc, m.opencv_vector(), P=Kc, criteria=crit)
+    x = x.reshape(-1, 2)
     r1 = m.forward(np.where(np.isfinite(x), x, ideal)) - q
     redo = ~(np.hypot(r1[:, 0], r1[:, 1]) <= tol)
     conv = np.ones(len(q), bool)
@@ -150,55 +181,118 @@ def _measure(calib, m, size, tol=1e-6, ideal=None):
         inv = m.inverse_info(q[redo], q0=ideal[redo])
         x[redo] = inv.q
         conv[redo] = inv.converged
+    return x, conv
+
+
+def _measure(calib, m, size, tol=1e-6, ideal=None, hull=None):
+    """Conversion errors of OpenCV model ``m`` against ``calib`` at every pixel ``q`` of the image
+    (and of the boards' ``hull``): distorted image ``|D_cv(U(q)) - q|`` (both closed form); ideal
+    image ``|U_cv(q) - U(q)|`` with ``U_cv`` as users will compute it (:func:`_undistort_cv`).
+    Pixels where the calibration's model is undefined (beyond its field of view) are left out."""
+    from .evaluation.field import inside_polygon
+    q = _pixel_grid(size)
+    ideal = calib.undistort(q) if ideal is None else ideal
+    ok = np.all(np.isfinite(ideal), axis=1)
+    in_hull = inside_polygon(q, hull) if hull is not None else None
+    q, ideal = q[ok], ideal[ok]
+    if not len(q):
+        raise EstimationError("the calibration's model cannot undistort any pixel of the image")
+    fwd = m.forward(ideal)
+    r = fwd - q
+    d = np.hypot(r[:, 0], r[:, 1])
+    fin = np.isfinite(d)
+    x, conv = _undistort_cv(m, q, ideal, tol)
+    conv &= np.all(np.isfinite(x), 1)
     di = np.hypot(*(x[conv] - ideal[conv]).T)
     unsolved = int((~ok).sum() + (~conv).sum())
     max_ideal = float(di.max()) if di.size else float("nan")
-    return float(np.sqrt(np.mean(d * d))), float(d.max()), max_ideal, int(ok.size), unsolved
+    dd = d[fin]
+    out = {"rms": float(np.sqrt(np.mean(dd * dd))) if dd.size else float("nan"),
+           "max": float(dd.max()) if dd.size else float("nan"), "max_ideal": max_ideal, "pixels": int(ok.size),
+           "unsolved": unsolved, "board_rms": None, "board_max": None, "board_pixels": 0}
+    if in_hull is not None:
+        hb = in_hull[ok] & fin
+        if hb.any():
+            e = d[hb]
+            out.update(board_rms=float(np.sqrt(np.mean(e * e))), board_max=float(e.max()), board_pixels=int(hb.sum()))
+    return out
 
 
-def convert_to_opencv(calib: Calibration, *, coefficients=None, grid_step=8.0, max_iter=200) -> OpenCVConversion:
+def _template(n, centre, scale):
+    if n == "fisheye":
+        return KannalaBrandtModel(None, centre=centre, scale=scale)
+    return OpenCVModel(None, centre=centre, scale=scale, n=n)
+
+
+def convert_to_opencv(calib: Calibration, *, coefficients=None, grid_step=8.0, max_iter=200,
+                      region="auto") -> OpenCVConversion:
     """The OpenCV model closest to ``calib.distortion``, with K kept, and its conversion error.
 
-    ``coefficients``: 4, 5 (k1 k2 p1 p2 k3, the default), 8 (+ k4 k5 k6, rational) or 12 (+ thin
-    prism s1..s4); None = the model's own count when it already is an OpenCV model, else 5.
-    ``grid_step``: spacing (px) of the fitting grid over the image (borders included). The error is
-    always measured at every pixel. An OpenCV model about K's centre with K's focal lengths
-    converts exactly.
+    ``coefficients``: 4, 5 (k1 k2 p1 p2 k3), 8 (+ k4 k5 k6, rational), 12 (+ thin prism s1..s4) or
+    "fisheye" (``cv2.fisheye``'s 4 coefficients); None = the model's own count when it already is an
+    OpenCV model, else 5 (:func:`best_conversion` chooses instead). ``region``: where the fit
+    matters: "boards" (the training boards' hull, :func:`boards_region`: what lenscal's model was
+    fitted on), "image" (the whole image), "auto" (the boards when the calibration holds poses,
+    else the image). ``grid_step``: spacing (px) of the fitting grid. The error is always
+    measured at every pixel, over the whole image and inside the boards' hull. An OpenCV model
+    about K's centre with K's focal lengths converts exactly.
 
     Without the rational terms k4..k6 the OpenCV model is linear in its coefficients, so the
-    closed form (eq. 15 applied to OpenCV's direction) is already the least-squares optimum; LM
-    (:func:`lenscal.methods.fit.fit_pairs`, centre fixed) confirms it. With them the problem is nearly
-    degenerate (the denominator duplicates the numerator's terms): LM buys a slightly lower RMS
-    with huge, cancelling coefficients and sometimes a *larger* worst case or a pole inside the
-    image. So the rational fit is kept only if it lowers the every-pixel maximum error by at least
-    10% over the best model with k4 = k5 = k6 = 0; otherwise those stay zero.
+    closed form is already the least-squares optimum; LM (:func:`lenscal.methods.fit.fit_pairs`,
+    centre fixed) confirms it. With them the problem is nearly degenerate (the denominator
+    duplicates the numerator's terms): LM buys a slightly lower RMS with huge, cancelling
+    coefficients and sometimes a *larger* worst case or a pole. So the rational fit is kept only if
+    it lowers the region's maximum error by at least 10% over the best model with k4 = k5 = k6 = 0.
     """
     K = _camera_matrix(calib)
     size = tuple(int(v) for v in calib.image_size)
     src = calib.distortion
     if coefficients is None:
-        n = src.config["n"] if isinstance(src, OpenCVModel) else 5
+        n = src.config["n"] if isinstance(src, OpenCVModel) else ("fisheye" if isinstance(src, KannalaBrandtModel)
+                                                                  else 5)
     else:
-        n = _check_n(coefficients)
+        n = _check_n(coefficients, _N_OPENCV + ("fisheye",))
     if not (isinstance(grid_step, (int, float)) and not isinstance(grid_step, bool) and grid_step > 0):
         raise InputError(f"`grid_step` must be a positive number of pixels, got {grid_step!r}")
+    if region not in ("auto", "boards", "image"):
+        raise InputError(f"`region` must be 'auto', 'boards' or 'image', got {region!r}")
+    hull = boards_region(calib)
+    if region == "boards" and hull is None:
+        raise InputError("the calibration holds no training poses: the boards' region is unknown (use region='image')")
+    fit_region = "boards" if (region == "boards" or (region == "auto" and hull is not None)) else "image"
     centre, scale = (K[0, 2], K[1, 2]), (K[0, 0], K[1, 1])
-    if isinstance(src, OpenCVModel) and _matches_K(src, K):
-        full = np.zeros(12)
-        full[: src.config["n"]] = src.coeffs
-        if not np.any(full[n:]):
+    if _matches_K(src, K) and ((isinstance(src, OpenCVModel) and n != "fisheye")
+                               or (isinstance(src, KannalaBrandtModel) and n == "fisheye")):
+        if n == "fisheye":
+            m = KannalaBrandtModel(src.coeffs, centre=centre, scale=scale)
+            exact = True
+        else:
+            full = np.zeros(12)
+            full[: src.config["n"]] = src.coeffs
+            exact = not np.any(full[n:])
             m = OpenCVModel(full[:n], centre=centre, scale=scale, n=n)
-            return OpenCVConversion(m, K.copy(), size, 0.0, 0.0, 0.0, True, size[0] * size[1])
+        if exact:
+            e = _measure(calib, m, size, hull=hull) if hull is not None else None
+            return OpenCVConversion(m, K.copy(), size, 0.0, 0.0, 0.0, True, size[0] * size[1],
+                                    board_rms_px=0.0 if e else None, board_max_px=0.0 if e else None,
+                                    board_pixels=e["board_pixels"] if e else 0, region=fit_region)
     q_d = _pixel_grid(size, float(grid_step))
+    if fit_region == "boards":
+        from .evaluation.field import inside_polygon
+        q_d = q_d[inside_polygon(q_d, hull)]
+        if len(q_d) < 200:  # a small hull: a finer grid inside it
+            q_d = _pixel_grid(size, max(1.0, float(grid_step) / 4))
+            q_d = q_d[inside_polygon(q_d, hull)]
     q_p = calib.undistort(q_d)
     ok = np.all(np.isfinite(q_p), axis=1)
-    if ok.sum() < 2 * n:
+    n_coef = 4 if n == "fisheye" else n
+    if ok.sum() < 2 * n_coef:
         raise EstimationError("the calibration's model cannot undistort enough of the image to fit an OpenCV model")
     q_d, q_p = q_d[ok], q_p[ok]
-    template = OpenCVModel(None, centre=centre, scale=scale, n=n)
+    template = _template(n, centre, scale)
     lin = fit_closed_form(q_d, q_p, template)
     ideal = None
-    if n > 5:
+    if n != "fisheye" and n > 5:
         # at zero coefficients the k4..k6 columns are minus the k1, k2, k3 ones: fold them in, which
         # gives the exact least-squares model with k4 = k5 = k6 = 0
         c = np.array(lin.coeffs)
@@ -210,12 +304,9 @@ def convert_to_opencv(calib: Calibration, *, coefficients=None, grid_step=8.0, m
         m, res = fit_pairs(q_d, q_p, lin, fix_centre=True, max_iter=max_iter)
         fit_lm = {"success": bool(res.success), "status": res.status, "iterations": int(res.nit),
                   "message": res.message}
-        q_all = _pixel_grid(size)
-        ideal = calib.undistort(q_all)
-        good = np.all(np.isfinite(ideal), axis=1)
         errs = []
         for mm in (lin, m):
-            e = np.hypot(*(mm.forward(ideal[good]) - q_all[good]).T)
+            e = np.hypot(*(mm.forward(q_p) - q_d).T)
             errs.append(float(e.max()) if e.size and np.all(np.isfinite(e)) else np.inf)
         if errs[1] <= 0.9 * errs[0]:
             fit, chosen = dict(fit_lm, start="linear (k4..k6 = 0), then LM", rational_kept=True,
@@ -228,24 +319,61 @@ def convert_to_opencv(calib: Calibration, *, coefficients=None, grid_step=8.0, m
                "message": res.message, "start": "linear"}
     d = np.hypot(*(chosen.forward(q_p) - q_d).T)
     fit.update(grid_step_px=float(grid_step), fit_points=int(len(q_d)), fit_rms_px=float(np.sqrt(np.mean(d * d))))
-    rms, mx, mxi, pixels, unsolved = _measure(calib, chosen, size, ideal=ideal)
-    return OpenCVConversion(chosen, K.copy(), size, rms, mx, mxi, False, pixels, unsolved, fit)
+    e = _measure(calib, chosen, size, ideal=ideal, hull=hull)
+    return OpenCVConversion(chosen, K.copy(), size, e["rms"], e["max"], e["max_ideal"], False, e["pixels"],
+                            e["unsolved"], fit, e["board_rms"], e["board_max"], e["board_pixels"], fit_region)
 
 
-def _conversion_for(calib, coefficients, conversion, max_error_px, allowed=_N_OPENCV):
+EXPORT_CANDIDATES = {"opencv": (5, 8, 12, "fisheye"), "ros": (5, 8, "fisheye")}
+ROS_MODELS = {5: "plumb_bob", 8: "rational_polynomial", "fisheye": "equidistant"}
+
+
+def best_conversion(calib: Calibration, fmt: str = "opencv", *, conversions=None):
+    """The OpenCV model that reproduces ``calib`` best inside the boards' region, among what the
+    format ``fmt`` can carry (:data:`EXPORT_CANDIDATES`: OpenCV 5, 8 rational, 12 rational + thin
+    prism, or ``cv2.fisheye``; ROS plumb_bob, rational_polynomial or equidistant): the lowest RMS
+    over the boards' hull (the whole image when unknown), a simpler one kept while within 5 % of it.
+    ``conversions``: {coefficients: OpenCVConversion} already computed (others are computed and
+    added). Returns ``(chosen, {coefficients: OpenCVConversion or the error message})``."""
+    if fmt not in EXPORT_CANDIDATES:
+        raise InputError(f"no OpenCV conversion for the {fmt!r} format")
+    table = {} if conversions is None else conversions
+    for n in EXPORT_CANDIDATES[fmt]:
+        if n not in table:
+            try:
+                table[n] = convert_to_opencv(calib, coefficients=n)
+            except EstimationError as e:
+                table[n] = str(e)
+
+    def score(c):
+        v = c.board_rms_px if c.board_rms_px is not None else c.rms_px
+        return v if np.isfinite(v) else np.inf
+    ok = [table[n] for n in EXPORT_CANDIDATES[fmt] if isinstance(table[n], OpenCVConversion)]
+    if not ok:
+        raise EstimationError(f"no OpenCV model could be fitted to this calibration ({table})")
+    best = min(score(c) for c in ok)
+    chosen = next(c for c in ok if score(c) <= 1.05 * best)
+    return chosen, table
+
+
+def _conversion_for(calib, coefficients, conversion, max_error_px, allowed=_N_OPENCV + ("fisheye",), fmt="opencv"):
+    """The conversion to write: the given one, the one of ``coefficients``, or the best for
+    ``fmt`` (:func:`best_conversion`); ``max_error_px`` bounds its error inside the boards' region
+    (the whole image without poses)."""
     if conversion is None:
-        conversion = convert_to_opencv(calib, coefficients=coefficients)
+        conversion = (convert_to_opencv(calib, coefficients=coefficients) if coefficients is not None
+                      else best_conversion(calib, fmt)[0])
     elif not isinstance(conversion, OpenCVConversion):
         raise InputError("`conversion` must be an OpenCVConversion from convert_to_opencv")
-    elif coefficients is not None and _check_n(coefficients) != conversion.n:
+    elif coefficients is not None and _check_n(coefficients, allowed) != conversion.n:
         raise InputError(f"`conversion` has {conversion.n} coefficients but {coefficients} were asked for")
     if conversion.n not in allowed:
         raise InputError(f"this format takes {' or '.join(map(str, allowed))} distortion coefficients, "
                          f"the conversion has {conversion.n}")
-    if max_error_px is not None and not conversion.max_px <= float(max_error_px):
-        raise EstimationError(f"the OpenCV model differs from the calibration by up to {conversion.max_px:.3g} px "
-                              f"(more than max_error_px={max_error_px}); try coefficients=12 (thin prism, OpenCV "
-                              f"format only) or use the lenscal model (json)")
+    worst = conversion.board_max_px if conversion.board_max_px is not None else conversion.max_px
+    if max_error_px is not None and not worst <= float(max_error_px):
+        raise EstimationError(f"the {conversion.label} model differs from the calibration by up to {worst:.3g} px "
+                              f"(more than max_error_px={max_error_px}); use the lenscal model (json)")
     return conversion
 
 
@@ -270,44 +398,53 @@ def _header_comments(calib, conv):
     w, h = calib.image_size
     lines = [f"# lenscal calibration, method {calib.method or 'unknown'}, image {w}x{h} (pixel (0,0) = centre "
              "of the top-left pixel)",
-             f"# distortion: lenscal '{calib.distortion.name}' model; exported as OpenCV "
-             f"{' '.join(conv.model.param_names)}",
+             f"# distortion: lenscal '{calib.distortion.name}' model; exported as {conv.label} "
+             f"{' '.join(conv.model.param_names)}" + (" (read it with cv2.fisheye)" if conv.kind == "fisheye" else ""),
              f"# conversion: {conv.describe()}"]
     if not conv.exact:
-        lines.append("# conversion error measured at every pixel: |D_opencv(U_lenscal(q)) - q| (distorted px); "
-                     "max_ideal = max |U_opencv(q) - U_lenscal(q)| (ideal px)")
-        if conv.max_px > _WARN_PX:
-            lines.append(f"# WARNING: this OpenCV model is off by up to {conv.max_px:.3g} px; "
+        lines.append("# conversion error measured at every pixel: |D_opencv(U_lenscal(q)) - q| (distorted px), inside "
+                     "the boards' hull (board_*) and over the image; max_ideal = max |U_opencv(q) - U_lenscal(q)|")
+        worst = conv.board_max_px if conv.board_max_px is not None else conv.max_px
+        if worst > _WARN_PX:
+            lines.append(f"# WARNING: this OpenCV model is off by up to {worst:.3g} px where the boards were; "
                          "use the lenscal model (json) where accuracy matters")
     if conv.unsolved:
-        lines.append(f"# {conv.unsolved} pixels could not be compared (a model is not invertible there)")
+        lines.append(f"# {conv.unsolved} pixels could not be compared (beyond a model's field of view, or not "
+                     "invertible there)")
     return lines
 
 
 def _error_block(conv, indent):
     p = " " * indent
     e = conv.error_dict()
-    mi = e["max_ideal"]
-    return ["conversion_error_px:", f"{p}rms: {_num(e['rms'])}", f"{p}max: {_num(e['max'])}",
-            f"{p}max_ideal: {_num(mi) if math.isfinite(mi) else '.nan'}", f"{p}exact: {int(e['exact'])}",
-            f"{p}pixels: {e['pixels']}"]
+
+    def num(v):
+        return _num(v) if v is not None and math.isfinite(v) else ".nan"
+    return ["conversion_error_px:", f"{p}rms: {num(e['rms'])}", f"{p}max: {num(e['max'])}",
+            f"{p}max_ideal: {num(e['max_ideal'])}", f"{p}board_rms: {num(e['board_rms'])}",
+            f"{p}board_max: {num(e['board_max'])}", f"{p}exact: {int(e['exact'])}",
+            f"{p}pixels: {e['pixels']}", f"{p}unsolved: {e['unsolved']}", f"{p}fitted_over: {e['fitted_over']}"]
 
 
 # --------------------------------------------------------------------------- formats
 def export_opencv(calib: Calibration, *, coefficients=None, conversion=None, max_error_px=None) -> str:
     """OpenCV FileStorage YAML (readable by ``cv2.FileStorage``): ``image_width``, ``image_height``,
-    ``camera_matrix``, ``distortion_coefficients`` and ``conversion_error_px`` {rms, max, max_ideal}.
+    ``camera_matrix``, ``distortion_model`` ("opencv": ``cv2.calibrateCamera``'s model, or
+    "fisheye": ``cv2.fisheye``'s), ``distortion_coefficients`` and ``conversion_error_px``.
 
-    ``coefficients`` 4/5/8/12 (see :func:`convert_to_opencv`), or a precomputed ``conversion``.
-    ``max_error_px``: raise EstimationError if the conversion is worse than this.
+    ``coefficients`` 4/5/8/12/"fisheye" (see :func:`convert_to_opencv`), a precomputed
+    ``conversion``, or neither: the model that reproduces the calibration best inside the boards'
+    region (:func:`best_conversion`). ``max_error_px``: raise EstimationError if the conversion is
+    worse than this inside the boards' region.
     """
-    conv = _conversion_for(calib, coefficients, conversion, max_error_px)
+    conv = _conversion_for(calib, coefficients, conversion, max_error_px, fmt="opencv")
     K = conv.camera_matrix
     w, h = calib.image_size
     lines = ["%YAML:1.0", "---"] + _header_comments(calib, conv) + [
         f"image_width: {int(w)}", f"image_height: {int(h)}",
         "camera_matrix: !!opencv-matrix", "   rows: 3", "   cols: 3", "   dt: d", f"   data: {_seq(K)}",
-        "distortion_coefficients: !!opencv-matrix", "   rows: 1", f"   cols: {conv.n}", "   dt: d",
+        f"distortion_model: {conv.kind}",
+        "distortion_coefficients: !!opencv-matrix", "   rows: 1", f"   cols: {len(conv.coefficients)}", "   dt: d",
         f"   data: {_seq(conv.coefficients)}",
         f"distortion_names: \"{' '.join(conv.model.param_names)}\""]
     lines += _error_block(conv, 3)
@@ -322,24 +459,24 @@ def export_ros(calib: Calibration, *, camera_name="camera", coefficients=None, p
                max_error_px=None) -> str:
     """ROS ``camera_info`` YAML (camera_calibration_parsers layout).
 
-    ``distortion_model`` is "plumb_bob" (5 coefficients, the default) or "rational_polynomial"
-    (``coefficients=8``); ``rectification_matrix`` is the identity; ``projection_matrix`` is
-    ``[P | 0]`` with ``P = projection`` (3x3, e.g. ``undistort_maps(...).camera_matrix``) or K.
-    The conversion error is written as ``conversion_error_px`` (ROS parsers ignore unknown keys)
-    and as comments.
+    ``distortion_model`` is "plumb_bob" (5 coefficients), "rational_polynomial" (8) or
+    "equidistant" (``cv2.fisheye``'s 4): ``coefficients`` 5, 8 or "fisheye" forces one, else the
+    one that reproduces the calibration best inside the boards' region (:func:`best_conversion`).
+    ``rectification_matrix`` is the identity; ``projection_matrix`` is ``[P | 0]`` with
+    ``P = projection`` (3x3, e.g. ``undistort_maps(...).camera_matrix``) or K. The conversion error
+    is written as ``conversion_error_px`` (ROS parsers ignore unknown keys) and as comments.
     """
     if not isinstance(camera_name, str) or not _ROS_NAME.match(camera_name):
         raise InputError(f"`camera_name` must be letters, digits and underscores, got {camera_name!r}")
     if coefficients is not None:
-        coefficients = _check_n(coefficients, (5, 8))
-    elif conversion is None:
-        coefficients = _ros_n(calib, None)
-    conv = _conversion_for(calib, coefficients, conversion, max_error_px, allowed=(4, 5, 8))
+        coefficients = _check_n(coefficients, (5, 8, "fisheye"))
+    conv = _conversion_for(calib, coefficients, conversion, max_error_px, allowed=(4, 5, 8, "fisheye"), fmt="ros")
     if conv.n == 4:  # plumb_bob has 5: k3 = 0 is exact
         conv = OpenCVConversion(OpenCVModel(np.append(conv.coefficients, 0.0), centre=conv.model.centre,
                                             scale=conv.model.scale, n=5), conv.camera_matrix, conv.image_size,
                                 conv.rms_px, conv.max_px, conv.max_ideal_px, conv.exact, conv.pixels,
-                                conv.unsolved, conv.fit)
+                                conv.unsolved, conv.fit, conv.board_rms_px, conv.board_max_px, conv.board_pixels,
+                                conv.region)
     K = conv.camera_matrix
     if projection is None:
         P3 = K
@@ -352,12 +489,12 @@ def export_ros(calib: Calibration, *, camera_name="camera", coefficients=None, p
             raise InputError(f"`projection` must be a finite 3x3 camera matrix, got shape {P3.shape}")
     P = np.hstack([P3, np.zeros((3, 1))])
     w, h = calib.image_size
-    model = "plumb_bob" if conv.n == 5 else "rational_polynomial"
     lines = _header_comments(calib, conv) + [
         f"image_width: {int(w)}", f"image_height: {int(h)}", f"camera_name: {camera_name}",
         "camera_matrix:", "  rows: 3", "  cols: 3", f"  data: {_seq(K)}",
-        f"distortion_model: {model}",
-        "distortion_coefficients:", "  rows: 1", f"  cols: {conv.n}", f"  data: {_seq(conv.coefficients)}",
+        f"distortion_model: {ROS_MODELS[conv.n]}",
+        "distortion_coefficients:", "  rows: 1", f"  cols: {len(conv.coefficients)}",
+        f"  data: {_seq(conv.coefficients)}",
         "rectification_matrix:", "  rows: 3", "  cols: 3", f"  data: {_seq(np.eye(3))}",
         "projection_matrix:", "  rows: 3", "  cols: 4", f"  data: {_seq(P)}"] + _error_block(conv, 2)
     return "\n".join(lines) + "\n"
@@ -373,7 +510,9 @@ def export_json(calib: Calibration) -> str:
 def write_export(calib: Calibration, fmt: str, path, **options) -> OpenCVConversion | None:
     """Export ``calib`` as ``fmt`` ("opencv", "ros" or "json") to ``path``, atomically (temporary
     file, then rename: a failure leaves no file and an existing one untouched). ``options`` go to
-    the format's exporter. Returns the OpenCV conversion (None for json) so callers can report it.
+    the format's exporter; without ``coefficients`` or ``conversion`` the OpenCV/ROS model is the
+    one that reproduces the calibration best inside the boards' region (:func:`best_conversion`).
+    Returns the OpenCV conversion written (None for json) so callers can report it.
     """
     if fmt not in EXPORT_FORMATS:
         raise InputError(f"unknown export format {fmt!r}; known: {', '.join(EXPORT_FORMATS)}")
@@ -388,16 +527,12 @@ def write_export(calib: Calibration, fmt: str, path, **options) -> OpenCVConvers
     if bad:
         raise InputError(f"unknown option(s) {', '.join(bad)} for the {fmt} export; known: {', '.join(allowed)}")
     conv = options.pop("conversion", None)
+    coefficients = options.get("coefficients")
     if conv is None:
-        conv = convert_to_opencv(calib, coefficients=options.get("coefficients") if fmt == "opencv"
-                                 else _ros_n(calib, options.get("coefficients")))
+        if coefficients is not None:
+            conv = convert_to_opencv(calib, coefficients=_check_n(coefficients, _N_OPENCV + ("fisheye",)))
+        else:
+            conv = best_conversion(calib, fmt)[0]
     text = (export_opencv if fmt == "opencv" else export_ros)(calib, conversion=conv, **options)
     write_atomic(path, text)
     return conv
-
-
-def _ros_n(calib, coefficients):
-    if coefficients is not None:
-        return _check_n(coefficients, (5, 8))
-    src = calib.distortion if isinstance(calib, Calibration) else None
-    return 8 if isinstance(src, OpenCVModel) and src.config["n"] > 5 else 5

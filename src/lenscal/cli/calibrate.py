@@ -6,7 +6,8 @@ import sys
 from pathlib import Path
 
 from ..errors import InputError
-from .common import add_detect_options, add_fit_options, check_alpha, check_output_dir, detect_from_args, fit_options
+from .common import (add_detect_options, add_fit_options, check_alpha, check_output_dir, detect_from_args, fit_options,
+                     selection_lines)
 
 __all__ = ["register_cli"]
 
@@ -41,12 +42,18 @@ def _cmd_calibrate(args) -> int:
     calib = calibrate(obs, method=args.method, **fit_options(args))
     if args.output_dir is not None:
         from .photos import run_output_dir
+        if "model_selection" in calib.diagnostics:
+            for line in selection_lines(calib.diagnostics["model_selection"]):
+                print(line, file=sys.stderr)
         for w in calib.diagnostics.get("warnings", []):
             print(f"warning: {w}", file=sys.stderr)
         return run_output_dir(args, obs, failures, calib)
     save_model(calib, args.output)
     d = calib.distortion
     fit = calib.diagnostics.get("distortion_fit", {})
+    if "model_selection" in calib.diagnostics:
+        for line in selection_lines(calib.diagnostics["model_selection"]):
+            print(line, file=sys.stderr)
     print(f"{args.method}: {len(obs)} views, {sum(v.count for v in obs.views)} corners; "
           f"fit rms {fit.get('rms_px', float('nan')):.4f} px; centre ({d.centre[0]:.2f}, {d.centre[1]:.2f}); "
           + ", ".join(f"{k}={v:.6g}" for k, v in d.params().items()), file=sys.stderr)

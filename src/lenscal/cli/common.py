@@ -12,7 +12,7 @@ from pathlib import Path
 from ..errors import EstimationError, InputError
 
 __all__ = ["Parser", "option_value", "fit_options", "add_fit_options", "parse_board", "add_detect_options",
-           "detect_from_args", "check_alpha", "OUTPUT_DIR_FILES", "check_output_dir"]
+           "detect_from_args", "check_alpha", "OUTPUT_DIR_FILES", "check_output_dir", "selection_lines"]
 
 
 class Parser(argparse.ArgumentParser):
@@ -33,7 +33,7 @@ def option_value(text):
 def fit_options(args) -> dict:
     """The method options given on the command line (the fit option group and ``--set``)."""
     opts = {}
-    for name in ("radial", "centre_sigma", "scale", "refine", "loss", "f_scale", "max_iter"):
+    for name in ("model", "radial", "centre_sigma", "scale", "refine", "loss", "f_scale", "max_iter"):
         v = getattr(args, name, None)
         if v is not None:
             opts[name] = v
@@ -54,8 +54,14 @@ def fit_options(args) -> dict:
 
 
 def add_fit_options(p):
-    g = p.add_argument_group("model and fit options (hmldc/mldc)")
-    g.add_argument("--radial", type=int, help="radial order 0-6 (k1..k6), default 2")
+    g = p.add_argument_group("model and fit options (hmldc/mldc)",
+                             "Without --model, --radial, --no-tangential or --prism, hmldc chooses the distortion model "
+                             "from the data (cross-validated held-out error) and prints its choice; any of them "
+                             "forces one.")
+    g.add_argument("--model", choices=["auto", "polynomial", "rational", "fisheye"],
+                   help="hmldc: the distortion family ('auto' = chosen from the data, the default; rational and fisheye "
+                        "take --set num=.. den=.. / --radial)")
+    g.add_argument("--radial", type=int, help="radial order: polynomial 0-6 (k1..k6, default 2), fisheye 0-4")
     g.add_argument("--no-tangential", action="store_true", help="drop the tangential terms p1, p2")
     g.add_argument("--prism", action="store_true", help="add thin-prism terms s1, s2")
     g.add_argument("--fix-centre", action="store_true", help="distortion centre fixed at the image centre")
@@ -140,3 +146,30 @@ def check_output_dir(out: Path) -> None:
             p = out / name
             if p.exists() and p.is_dir() != (name == "undistorted"):
                 raise InputError(f"'{p}' exists and is {'not ' if name == 'undistorted' else ''}a folder")
+
+
+def selection_lines(selection: dict, limit: int = 6) -> list[str]:
+    """The model-selection table of ``diagnostics["model_selection"]`` as text lines: the criterion,
+    then the candidates fitted in full and the best others by held-out error (at most ``limit``
+    besides the chosen), one per line: model, coefficients, held-out RMS, chosen."""
+    rows = [r for r in selection.get("candidates", []) if r.get("heldout_rms_px") is not None
+            or r.get("train_rms_px") is not None]
+
+    def err(r):
+        v = r.get("heldout_rms_px")
+        return v if v is not None else r.get("train_rms_px") or float("inf")
+    chosen = [r for r in rows if r.get("chosen")]
+    shown = sorted((r for r in rows if not r.get("chosen") and r.get("one_to_one") is not False), key=err)[:limit]
+    rejected = [r for r in rows if r.get("one_to_one") is False]
+    out = [f"model selection: {selection.get('criterion', '')}",
+           f"  {'model':42s} {'coeffs':>6s}  {'held-out RMS px':>15s}"]
+    for r in sorted(chosen + shown, key=err):
+        mark = "  <- chosen" if r.get("chosen") else ""
+        v = err(r)
+        out.append(f"  {r['model']:42s} {r['coefficients']:6d}  {v:15.5f}{mark}")
+    if rejected:
+        out.append(f"  ({len(rejected)} candidate(s) rejected: not one-to-one over the image, e.g. "
+                   f"{rejected[0]['model']}: {rejected[0].get('rejected', '')})")
+    for n in selection.get("notes", []):
+        out.append(f"  note: {n}")
+    return out

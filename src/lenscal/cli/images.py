@@ -10,7 +10,7 @@ from ..images import output_image_name, read_raw, write_image
 from ..remap import undistort_image
 from .common import add_detect_options, check_alpha, detect_from_args
 
-__all__ = ["register_cli", "undistort_files"]
+__all__ = ["register_cli", "undistort_files", "conversion_lines"]
 
 
 def _cmd_export(args) -> int:
@@ -25,11 +25,39 @@ def _cmd_export(args) -> int:
         options["camera_name"] = args.camera_name
     if args.max_error is not None and args.format != "json":
         options["max_error_px"] = args.max_error
+    if args.format != "json" and args.coefficients is None and calib.camera_matrix is not None:
+        from ..export import best_conversion
+        conv, table = best_conversion(calib, args.format)
+        for line in conversion_lines(table, conv, args.format):
+            print(line, file=sys.stderr)
+        options["conversion"] = conv
     conv = write_export(calib, args.format, out, **options)
     if conv is not None:
-        print(f"conversion to OpenCV's model ({conv.n} coefficients): " + conv.describe(), file=sys.stderr)
+        print(f"wrote the {conv.label} model: conversion error " + conv.describe(), file=sys.stderr)
     print(f"wrote {out}", file=sys.stderr)
     return 0
+
+
+def _coefficients(text):
+    if text == "fisheye":
+        return text
+    if text in ("4", "5", "8", "12"):
+        return int(text)
+    raise InputError(f"--coefficients must be 4, 5, 8, 12 or fisheye, got {text!r}")
+
+
+def conversion_lines(table, chosen, fmt) -> list[str]:
+    """The export candidates of :func:`lenscal.export.best_conversion` as text lines, the chosen
+    marked: the OpenCV model, its error inside the boards' hull and over the whole image."""
+    out = [f"{fmt} export: the OpenCV model reproducing the calibration best inside the boards' region"]
+    for n, c in table.items():
+        if isinstance(c, str):
+            out.append(f"  {str(n):8s} failed: {c}")
+            continue
+        board = "n/a" if c.board_rms_px is None else f"rms {c.board_rms_px:.3f} max {c.board_max_px:.3f}"
+        mark = "  <- written" if c is chosen else ""
+        out.append(f"  {c.label:28s} boards {board} px; image rms {c.rms_px:.3g} max {c.max_px:.3g} px{mark}")
+    return out
 
 
 def undistort_files(calib, files, out_dir, maps, *, first=None, quiet=()):
@@ -103,8 +131,10 @@ def register_cli(sub) -> None:
     e.add_argument("--model", required=True, metavar="FILE", help="lenscal.model/1 file")
     e.add_argument("--format", required=True, choices=["opencv", "ros", "json"], help="output format")
     e.add_argument("--output", metavar="FILE", help="file to write (default: next to the model)")
-    e.add_argument("--coefficients", type=int, choices=[4, 5, 8, 12],
-                   help="number of OpenCV coefficients to fit (default 5: k1 k2 p1 p2 k3)")
+    e.add_argument("--coefficients", type=_coefficients, metavar="{4,5,8,12,fisheye}",
+                   help="the OpenCV model to fit: 4/5 (k1 k2 p1 p2 [k3]), 8 (rational), 12 (rational + thin prism; "
+                        "OpenCV only), fisheye (cv2.fisheye / ROS equidistant); default: the one that reproduces the "
+                        "model best inside the boards' region")
     e.add_argument("--camera-name", help="ROS camera_name (default 'camera')")
     e.add_argument("--max-error", type=float, metavar="PX",
                    help="fail (exit 1) if the conversion error exceeds this, px")

@@ -75,7 +75,7 @@ def run_output_dir(args, obs, failures, calib) -> int:
     from ..calibration import save_model
     from ..images import image_files, view_names
     from ..evaluation import test_error
-    from ..export import convert_to_opencv, write_export
+    from ..export import ROS_MODELS, best_conversion, write_export
     from ..observations import save_observations
     from ..remap import undistort_maps
     out = Path(args.output_dir)
@@ -97,12 +97,14 @@ def run_output_dir(args, obs, failures, calib) -> int:
         maps = undistort_maps(calib, new_camera="keep" if alpha is None else float(alpha))
         n_und, und_fail = undistort_files(calib, files, tmp / "undistorted", maps,
                                            quiet=set(failures) | {Path(n).name for n in failures})
-        # exports: one conversion for both (ROS plumb_bob = OpenCV's 5 coefficients)
-        conv = None
+        # exports: the OpenCV model that reproduces the calibration best inside the boards' region, for
+        # each format (the candidates fitted once for both)
+        conv = conv_ros = None
         if has_K:
-            conv = convert_to_opencv(calib, coefficients=5)
+            conv, table = best_conversion(calib, "opencv")
+            conv_ros, _ = best_conversion(calib, "ros", conversions=table)
             write_export(calib, "opencv", tmp / "opencv.yaml", conversion=conv)
-            write_export(calib, "ros", tmp / "ros.yaml", conversion=conv, coefficients=5)
+            write_export(calib, "ros", tmp / "ros.yaml", conversion=conv_ros)
         # held-out error
         cv, cv_why = _held_out(obs, args.method, fit_options(args), args.kfold)
         # report
@@ -119,7 +121,7 @@ def run_output_dir(args, obs, failures, calib) -> int:
                     warnings.simplefilter("ignore", RuntimeWarning)
                     write_report(calib, obs, tmp / "report.html",
                                  images=[files[names.index(v)] for v in obs.names],
-                                 title=title, sources=sources)
+                                 title=title, sources=sources, conversions=table if has_K else None)
             except LenscalError as e:  # e.g. no matplotlib: everything else is still useful
                 report_note = str(e)
         te = test_error(calib, obs) if has_K else None
@@ -146,7 +148,9 @@ def run_output_dir(args, obs, failures, calib) -> int:
     else:
         p(f"held-out error: {cv_why}")
     if conv is not None:
-        p(f"OpenCV/ROS export ({conv.n} coefficients): conversion error " + conv.describe())
+        p("OpenCV export (opencv.yaml): conversion error " + conv.describe())
+        p("ROS export (ros.yaml, " + ROS_MODELS[conv_ros.n if conv_ros.n != 4 else 5] + "): conversion error "
+          + conv_ros.describe())
     else:
         p("OpenCV/ROS exports: not written (the model has no camera matrix)")
     p(f"undistorted {n_und} of {n_img} images ({maps.valid_fraction:.1%} of output pixels have a source)")

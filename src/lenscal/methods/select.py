@@ -302,10 +302,10 @@ def _choose(cands, n_obs, with_cv):
     return cur
 
 
-def _admissible(c, obs, observed):
-    """Is candidate ``c``'s model one-to-one over the whole image? A coarse check of its
-    linearised model, the dense check once it is fitted in full."""
-    dense = c.fitted is not None
+def _admissible(c, obs, observed, dense=False):
+    """Is candidate ``c``'s model one-to-one over the whole image? A coarse check (6000 grid
+    points) while searching; ``dense`` (the full check of :func:`check_one_to_one`) for the
+    final choice."""
     if c.one_to_one is None or (dense and not c.checked_dense):
         c.one_to_one = check_one_to_one(c.model, obs.image_size, observed=observed,
                                         **({} if dense else {"n_points": 6000, "n_roundtrip": 300}))
@@ -333,8 +333,8 @@ def select_model(obs, *, scale="auto", refine_options=None, families=("polynomia
     fold_of, n_folds = _folds(V)
     notes = []
     if with_cv:
-        criterion = (f"leave-one-view-out cross-validation ({n_folds} folds; held-out reprojection error, "
-                     f"second-order refits), forward selection along each family's ladder")
+        criterion = (f"leave-one-view-out cross-validation ({n_folds} folds, held-out reprojection error); the "
+                     f"simpler model unless the richer one is better by {K_SE:g} standard error")
     else:
         criterion = "Bayesian information criterion on the training residuals"
         notes.append(f"{V} views are too few for cross-validation (it needs {MIN_CV_VIEWS}): "
@@ -367,62 +367,58 @@ def select_model(obs, *, scale="auto", refine_options=None, families=("polynomia
 
     def run_family(family, config, rf):
         """The family's choice, fitted in full (None: no admissible member): a local search along
-        its ladder from the fitted ``config``. At each fitted member every candidate is scored
-        (second order about it); the search moves to the best neighbour (:func:`neighbours`) that
-        is better (:func:`_better`), fits it in full from its estimate, and scores again there;
-        it stops where no neighbour is better."""
+        its ladder from the fitted ``config``. At the current choice every member is scored (second
+        order about its fit); the search visits the neighbour (:func:`neighbours`) that looks
+        better, the simplest first, fits it in full from its estimate and scores it at its own fit;
+        the choice among the members fitted so far is :func:`_choose`'s (the simpler unless the
+        richer is better by the margin), from their own scores. It stops when no unvisited
+        neighbour of the choice looks better."""
         def key(cfg):
             return (family, tuple(sorted(cfg.items())))
-        fulls = {key(config): rf}
-        own = {}  # each fitted member's score at its own fit (only the folds' refits linearised)
-        cur_key = key(config)
+        own = {}      # member key -> its Candidate scored at its own fit
+        at = {}       # member key -> the scores of every member at that fit
+        cur_rf, cur_key = rf, key(config)
         for _ in range(MAX_STEPS):
-            rf = fulls[cur_key]
-            scores = _score_family(obs, rf, family, fold_of, n_folds, with_cv)
-            for k, f in fulls.items():
-                if k in scores:
-                    scores[k].fitted, scores[k].model = f, f.model
-            table.update(scores)
-            cur = scores[cur_key]
-            here = _admissible(cur, obs, observed)
-            if here:
-                own[cur_key] = cur
-            # the neighbours; one that is not one-to-one is replaced by the next member in the same
-            # direction (a member may fold where the next does not)
+            scores = _score_family(obs, cur_rf, family, fold_of, n_folds, with_cv)
+            scores[cur_key].fitted, scores[cur_key].model = cur_rf, cur_rf.model
+            at[cur_key] = scores
+            table.update({k: c for k, c in scores.items() if k not in own})
+            if _admissible(scores[cur_key], obs, observed):
+                own[cur_key] = table[cur_key] = scores[cur_key]
+            if not own:
+                return None
+            best = _choose(list(own.values()), n_obs, with_cv)
+            here = at[best.key]
+            # the choice's neighbours not visited yet; one that is not one-to-one is replaced by the
+            # next member in the same direction (a member may fold where the next does not)
             moves = []
-            for c in neighbours(family, cur.config):
+            for c in neighbours(family, best.config):
                 for _ in range(3):
-                    if key(c) not in scores:
+                    k = key(c)
+                    if k not in here or k in at:
                         break
-                    if _admissible(scores[key(c)], obs, observed):
-                        moves.append(scores[key(c)])
+                    if _admissible(here[k], obs, observed):
+                        moves.append(here[k])
                         break
-                    c = _further(family, cur.config, c)
+                    c = _further(family, best.config, c)
                     if c is None:
                         break
-            moves = [c for c in moves if not here or _move_ok(c, cur, n_obs, with_cv)]
-            moves.sort(key=lambda c: c.heldout_sse.sum() if with_cv else c.train_sse)
-            nxt = None
-            for c in moves:
-                if c.key in fulls:
-                    continue  # fitted before and left: no cycles
-                if not _admissible(c, obs, observed):
-                    continue
-                try:  # fit the neighbour in full from its second-order estimate
-                    rf_c = fit(family, c.config, start=(c.model, c.start_K, rf.rvecs, rf.tvecs))
+            looks = [c for c in moves if _better(c, best, n_obs, with_cv, k_se=0.0)]
+            looks.sort(key=lambda c: (c.n_coeffs > best.n_coeffs, c.heldout_sse.sum() if with_cv else c.train_sse))
+            visited = None
+            for c in looks:
+                try:  # fit the neighbour in full from its second-order estimate about the choice
+                    rf_c = fit(family, c.config, start=(c.model, c.start_K, best.fitted.rvecs, best.fitted.tvecs))
                 except EstimationError as e:
                     c.note = f"its full fit failed: {e}"
                     c.one_to_one = _NOT_FITTED
+                    at[c.key] = {}
                     continue
-                c.fitted, c.model, c.one_to_one = rf_c, rf_c.model, None
-                if _admissible(c, obs, observed):
-                    nxt = c
-                    fulls[c.key] = rf_c
-                    break
-            if nxt is None:
+                visited = (c.key, rf_c)
                 break
-            cur_key = nxt.key
-        # the fitted members compared at their own fits (the search moved on second-order estimates)
+            if visited is None:
+                break
+            cur_key, cur_rf = visited
         return _choose(list(own.values()), n_obs, with_cv) if own else None
 
     reasons = {}
@@ -447,9 +443,14 @@ def select_model(obs, *, scale="auto", refine_options=None, families=("polynomia
             reasons[family] = ("no member is one-to-one over the image" +
                                (f" (e.g. {bad[0].name}: {bad[0].one_to_one.reason})" if bad else ""))
     finalists = [c for c in chosen.values() if c is not None]
+    while finalists:
+        pick = _choose(finalists, n_obs, with_cv)  # each finalist is fitted; the dense check decides
+        if _admissible(pick, obs, observed, dense=True):
+            break
+        reasons[pick.family] = f"{pick.name}: {pick.one_to_one.reason}"
+        finalists = [c for c in finalists if c is not pick]
     if not finalists:
         raise EstimationError("no candidate model is valid: " + "; ".join(f"{f}: {r}" for f, r in reasons.items()))
-    pick = _choose(finalists, n_obs, with_cv)  # each finalist is fitted and one-to-one
     for f, r in reasons.items():
         notes.append(f"{f} family: {r}")
     return Selection(refinement=pick.fitted, chosen=pick, candidates=list(table.values()), criterion=criterion,

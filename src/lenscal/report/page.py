@@ -9,7 +9,7 @@ import numpy as np
 
 from .._io import write_atomic
 from ..calibration import Calibration
-from ..errors import InputError, LenscalError
+from ..errors import EstimationError, InputError, LenscalError
 from ..models import OpenCVModel, PolynomialModel
 from ..observations import Observations
 from .analysis import (_cells, _check_inputs, _corner_effects, _exaggeration, _get, _has_K, _image_paths, _meaning,
@@ -23,7 +23,7 @@ __all__ = ["make_report", "write_report", "SECTIONS"]
 
 
 SECTIONS = (("summary", "Summary"), ("coverage", "Coverage of the image"), ("residuals", "Residuals"),
-            ("distortion", "Distortion field"), ("views", "Per-view errors"),
+            ("distortion", "Distortion field"), ("model", "Model choice"), ("views", "Per-view errors"),
             ("metrics", "Train / test metrics"), ("parameters", "Parameters and uncertainty"),
             ("exports", "Exports"), ("images", "Undistorted images"))
 
@@ -456,14 +456,17 @@ def _section_summary(c):
 
 
 def make_report(calib: Calibration, obs: Observations, *, test: Observations | None = None, truth=None,
-                images=None, title: str | None = None, sources: dict | None = None) -> str:
+                images=None, title: str | None = None, sources: dict | None = None, conversions=None) -> str:
     """The HTML report of ``calib`` with its training observations ``obs``, as one string.
 
     ``test``: held-out observations (same board and image size); ``truth``: the ground truth of a
     simulation (anything :func:`lenscal.evaluation.as_truth` takes) for the field and parameter
     errors; ``images``: a folder (or a list of image files) of which up to two are shown
     undistorted, views named like the files first; ``title``; ``sources``: {label: file name} listed
-    under the title. Observations or truth of another board or image size -> InputError.
+    under the title. ``conversions``: the OpenCV conversions of the exports written beside the report
+    ({coefficients: OpenCVConversion}, from :func:`lenscal.export.best_conversion`), so that the page
+    quotes the same files (computed here when not given). Observations or truth of another board
+    or image size -> InputError.
     """
     if importlib.util.find_spec("matplotlib") is None:
         raise LenscalError("the report needs matplotlib: pip install 'lenscal[plots]'")
@@ -478,7 +481,8 @@ def make_report(calib: Calibration, obs: Observations, *, test: Observations | N
                               "calibrated on?")
     sec = {"coverage": _section_coverage(c), "residuals": _section_residuals(c),
            "distortion": _section_distortion(c), "views": _section_views(c), "metrics": _section_metrics(c),
-           "parameters": _section_parameters(c), "exports": _section_exports(c)}
+           "parameters": _section_parameters(c), "exports": _section_exports(c, conversions),
+           "model": _section_model(c)}
     if images is not None:
         sec["images"] = _images_section(calib, paths, img_notes, (("train", obs), ("test", test)))
     sec["summary"] = _section_summary(c)  # last: it shows what the others found
@@ -500,51 +504,79 @@ def make_report(calib: Calibration, obs: Observations, *, test: Observations | N
             "</body></html>\n")
 
 
-def _section_exports(c):
-    from ..export import convert_to_opencv
+def _section_model(c):
+    sel = c.calib.diagnostics.get("model_selection")
+    m = c.model
+    if not sel:
+        return _note(f"The {_esc(m.name)} model was given ({_esc(', '.join(m.param_names) or 'no coefficients')}); "
+                     "no model was chosen from the data.")
+    rows = []
+    cands = [r for r in sel["candidates"] if r.get("heldout_rms_px") is not None or r.get("train_rms_px") is not None]
+    cands.sort(key=lambda r: (r.get("heldout_rms_px") if r.get("heldout_rms_px") is not None
+                              else r.get("train_rms_px")))
+    for r in cands[:_MAX_SMALL_MULTIPLES]:
+        state = "chosen" if r.get("chosen") else ("not one-to-one" if r.get("one_to_one") is False else "")
+        name = f"<b>{_esc(r['model'])}</b>" if r.get("chosen") else _esc(r["model"])
+        rows.append([name, str(r["coefficients"]), _f(r.get("heldout_rms_px"), ".5f"), _f(r.get("train_rms_px"), ".5f"),
+                     "fitted" if r.get("fitted") else "second order", _esc(state)])
+    out = _note(f"Chosen: <b>{_esc(sel['chosen'])}</b>, by {_esc(sel['criterion'])}. Only models whose "
+                "undistortion is one-to-one over the whole image may be chosen.")
+    out += _table(["model", "coefficients", "held-out RMS px", "training RMS px", "scored", ""], rows, left=(0, 4, 5))
+    for n in sel.get("notes", []):
+        out += _note(_esc(n))
+    return out
+
+
+def _section_exports(c, conversions=None):
+    from ..export import EXPORT_CANDIDATES, ROS_MODELS, best_conversion
     calib, size = c.calib, c.size
     if not _has_K(calib):
         return _note("The model has no camera matrix K: it can only be exported as lenscal JSON "
                      "(OpenCV and ROS need K).")
-    rows, convs = [], []
-    counts = [(5, "OpenCV YAML; ROS camera_info plumb_bob"), (8, "OpenCV YAML; ROS camera_info rational_polynomial")]
-    if isinstance(c.model, OpenCVModel) and c.model.config["n"] not in (5, 8):
-        counts.append((c.model.config["n"], "OpenCV YAML" + ("; ROS camera_info plumb_bob"
-                                                           if c.model.config["n"] == 4 else "")))
-    for n, formats in counts:
-        conv, err = _safe(convert_to_opencv, calib, coefficients=n)
-        if conv is None:
-            rows.append([str(n), _esc(formats), "&mdash;", "&mdash;", "&mdash;", "", _esc(err)])
+    table = dict(conversions or {})
+    try:
+        conv, table = best_conversion(calib, "opencv", conversions=table)
+        ros, _ = best_conversion(calib, "ros", conversions=table)
+    except (EstimationError, InputError) as e:
+        return _note(f"No OpenCV model could be fitted: {_esc(e)}", "warn")
+    rows = []
+    for n, cv in table.items():
+        carriers = ["OpenCV YAML"] + ([f"ROS {ROS_MODELS[n]}"] if n in ROS_MODELS else [])
+        written = [f for f, ok in (("OpenCV", cv is conv), ("ROS", cv is ros)) if ok]
+        where = ", ".join(carriers) + (f" &mdash; <b>written ({', '.join(written)})</b>" if written else "")
+        if isinstance(cv, str):
+            rows.append([_esc(str(n)), where, "&mdash;", "&mdash;", "&mdash;", "&mdash;", _esc(cv)])
             continue
-        convs.append(conv)
-        bad = conv.max_px > _WARN_CONVERSION_PX
-        rows.append([f"{n} ({' '.join(conv.model.param_names)})", _esc(formats), _f(conv.rms_px, ".3g"),
-                     (f'<span class="bad">{_f(conv.max_px, ".3g")}</span>' if bad else _f(conv.max_px, ".3g")),
-                     _f(conv.max_ideal_px, ".3g"), "exact" if conv.exact else "fitted",
-                     _esc(", ".join(f"{k}={v:.5g}" for k, v in conv.model.params().items()))])
-    out = _table(["OpenCV coefficients", "used by", "RMS px", "max px", "max ideal px", "", "coefficients"], rows,
-                 left=(0, 1, 5, 6))
-    out += _note("Error of the exported OpenCV model against this calibration at <i>every</i> pixel of the image: "
-                 "|D<sub>cv</sub>(U(q)) &minus; q| in the captured image (RMS, max) and "
-                 "|U<sub>cv</sub>(q) &minus; U(q)| in the ideal image (max ideal); K is kept. The lenscal JSON model is exact. "
+        bmax = cv.board_max_px if cv.board_max_px is not None else cv.max_px
+        bad = bmax > _WARN_CONVERSION_PX
+        rows.append([_esc(cv.label) + (f" ({' '.join(cv.model.param_names)})"), where,
+                     _f(cv.board_rms_px, ".3g"),
+                     (f'<span class="bad">{_f(bmax, ".3g")}</span>' if bad else _f(bmax, ".3g")),
+                     _f(cv.rms_px, ".3g"), _f(cv.max_px, ".3g"),
+                     _esc(", ".join(f"{k}={v:.5g}" for k, v in cv.model.params().items()))])
+    out = _table(["OpenCV model", "format", "boards RMS px", "boards max px", "image RMS px", "image max px",
+                  "coefficients"], rows, left=(0, 1, 6))
+    out += _note("Error of each OpenCV model against this calibration at <i>every</i> pixel, "
+                 "|D<sub>cv</sub>(U(q)) &minus; q| in the captured image, inside the training boards' hull and over "
+                 "the whole image; K is kept. Each format gets the model that reproduces the calibration best "
+                 f"inside the boards ({', '.join(map(str, EXPORT_CANDIDATES['opencv']))} for OpenCV, "
+                 f"{', '.join(map(str, EXPORT_CANDIDATES['ros']))} for ROS). The lenscal JSON model is exact. "
                  f"Red: above {_WARN_CONVERSION_PX} px.")
-    if convs:
-        best = min(convs, key=lambda cv: cv.max_px)
-        c.facts["export_max"] = best.max_px
-        if best.max_px > _WARN_CONVERSION_PX:
-            c.warnings.append(f"the OpenCV/ROS exports differ from this model by up to {best.max_px:.2g} px "
-                              "somewhere in the image; use the lenscal model where that matters")
-        conv = convs[0]
-        if not conv.exact:
-            from ..evaluation import image_grid
-            nx = 81
-            ny = max(5, int(round(nx * size[1] / size[0])))
-            q = image_grid(size, nx, ny)
-            e = np.hypot(*(conv.model.forward(calib.undistort(q)) - q).T)
-            out += _fig_html(_fig_map(size, q, e, f"OpenCV {conv.n}-coefficient export: error", "px", (ny, nx),
-                                      "magma_r"), "conversion error map",
-                             f"Where the {conv.n}-coefficient OpenCV export differs from the model "
-                             "(captured-image px).")
+    best = conv.board_max_px if conv.board_max_px is not None else conv.max_px
+    c.facts["export_max"] = best
+    if best > _WARN_CONVERSION_PX:
+        c.warnings.append(f"the OpenCV export differs from this model by up to {best:.2g} px where the boards were; "
+                          "use the lenscal model where that matters")
+    if not conv.exact:
+        from ..evaluation import image_grid
+        nx = 81
+        ny = max(5, int(round(nx * size[1] / size[0])))
+        q = image_grid(size, nx, ny)
+        e = np.hypot(*(conv.model.forward(calib.undistort(q)) - q).T)
+        out += _fig_html(_fig_map(size, q, np.minimum(e, 10 * max(best, 1e-3)), f"{conv.label} export: error", "px",
+                                  (ny, nx), "magma_r"), "conversion error map",
+                         f"Where the written {conv.label} OpenCV export differs from the model (captured-image px; "
+                         f"clipped at {10 * max(best, 1e-3):.2g} px).")
     return out
 
 
