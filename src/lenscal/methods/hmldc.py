@@ -18,7 +18,9 @@ from .._checks import check_int
 from ..models.one_to_one import check_one_to_one
 from .common import (finish, fit_full, fit_summary, initial_model, model_config, model_template, pinhole_start,
                      record_refinement)
-from .select import check_support, describe, select_model
+from .common import refine as refine_stage
+from .outliers import K_SIGMA, clean, outlier_list, without
+from .select import BASE_MEMBER, check_support, describe, select_model
 from .fit import fit_homography_constrained, theta_uncertainty
 from .validate import method_entry
 
@@ -28,7 +30,7 @@ __all__ = ["hmldc"]
 @method_entry
 def hmldc(obs: Observations, *, model="auto", radial=None, tangential=None, prism=None, num=None, den=None,
           fix_centre=False, centre_sigma="auto", scale="auto", refine="full", loss="linear", f_scale=1.0,
-          max_iter=200) -> Calibration:
+          max_iter=200, outliers="reject") -> Calibration:
     """Homography-constrained metric lens-distortion calibration (the default method).
 
     The distortion first, from the board's metric structure: the closed-form start (per-view
@@ -62,13 +64,19 @@ def hmldc(obs: Observations, *, model="auto", radial=None, tangential=None, pris
         Robust loss ("linear", "huber", "cauchy") on corner residuals and its scale, px.
     max_iter : int
         Iteration limit of every LM stage.
+    outliers : "reject" or "keep"
+        "reject" (default): corners whose residual exceeds 4.5 robust standard deviations of their
+        view are set aside (iteratively, :mod:`lenscal.methods.outliers`) and named in
+        ``diagnostics["outliers"]``; "keep": every corner counts.
     """
     t0 = time.perf_counter()
     options = dict(model=model, radial=radial, tangential=tangential, prism=prism, num=num, den=den,
                    fix_centre=fix_centre, centre_sigma=centre_sigma, scale=scale, refine=refine, loss=loss,
-                   f_scale=f_scale, max_iter=max_iter)
+                   f_scale=f_scale, max_iter=max_iter, outliers=outliers)
     if refine not in ("none", "full", None):
         raise InputError(f"option `refine` must be 'none' or 'full', got {refine!r}")
+    if outliers not in ("reject", "keep"):
+        raise InputError(f"option `outliers` must be 'reject' or 'keep', got {outliers!r}")
     check_int(max_iter, "option `max_iter`", 1)
     w, h = obs.image_size
     if centre_sigma == "auto":
@@ -94,21 +102,49 @@ def hmldc(obs: Observations, *, model="auto", radial=None, tangential=None, pris
     diag = {"stages": {}, "distortion_fit": {"stage": "refine", "centre_sigma_px": centre_sigma,
                                              "scale_during_fit": None}}
     observed = obs.corners().reshape(-1, 2)
+    reject = outliers == "reject"
+
+    def refit(obs_in, rf):
+        return refine_stage(obs_in, rf.model, rf.K, rf.rvecs, rf.tvecs, **ro)
+    mask = None
     if auto:
-        sel = select_model(obs, scale=scale, refine_options=ro)
+        base_config = dict(BASE_MEMBER["polynomial"])
+        base_template = model_template(obs, "polynomial", base_config, scale)
+        if reject:  # the outliers first, with the paper's model: they must not steer the choice
+            rf0, mask, dist = clean(obs, lambda: fit_full(obs, base_template, **ro)[0], refit)
+        else:
+            rf0 = fit_full(obs, base_template, **ro)[0]
+        obs_in = without(obs, mask) if mask is not None and mask.any() else obs
+        sel = select_model(obs_in, scale=scale, refine_options=ro, base=(base_config, rf0))
         rf = sel.refinement
-        diag["model_selection"] = sel.table(sum(v.count for v in obs.views))
-        one = sel.chosen.one_to_one
+        if reject:  # and again with the chosen model
+            rf, mask, dist = clean(obs, lambda: rf, refit, mask=mask)
+        diag["model_selection"] = sel.table(sum(v.count for v in obs_in.views))
+        one = sel.chosen.one_to_one if not (mask is not None and mask.any()) else \
+            check_one_to_one(rf.model, obs.image_size, observed=without(obs, mask).corners().reshape(-1, 2))
         warnings = list(sel.notes)
     else:
-        rf, m0 = fit_full(obs, template, **ro)
-        diag["initial"] = m0.params()
+        if reject:
+            rf, mask, dist = clean(obs, lambda: fit_full(obs, template, **ro)[0], refit)
+        else:
+            rf = fit_full(obs, template, **ro)[0]
         one = check_one_to_one(rf.model, obs.image_size, observed=observed)
         warnings = [] if one.ok else [f"the {describe(family, config)} model is not one-to-one over the image: "
                                       f"{one.reason}; undistorted images and points there are wrong"]
-        support = check_support(obs, rf, family, config)
+        support = check_support(obs if mask is None else without(obs, mask), rf, family, config)
         if support:
             warnings.append(support)
+    if reject:
+        listed = outlier_list(obs, mask, dist)
+        diag["outliers"] = listed
+        if listed:
+            n_all = sum(v.count for v in obs.views)
+            w0 = listed[0]
+            warnings.append(f"{len(listed)} of {n_all} corners ({len(listed) / n_all:.2%}) set aside as outliers "
+                            f"(residual above {K_SIGMA:g} robust standard deviations of their view; the worst: view "
+                            f"{w0['view']} corner {w0['corner']}, {w0['residual_px']:.2f} px); `outliers=\"keep\"` "
+                            f"keeps them")
+        obs = without(obs, mask) if mask.any() else obs
     diag["one_to_one"] = one.to_dict()
     diag["distortion_fit"]["scale_during_fit"] = float(rf.model.scale[0])
     if warnings:
