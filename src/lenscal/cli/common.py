@@ -33,7 +33,7 @@ def option_value(text):
 def fit_options(args) -> dict:
     """The method options given on the command line (the fit option group and ``--set``)."""
     opts = {}
-    for name in ("model", "radial", "centre_sigma", "scale", "refine", "loss", "f_scale", "max_iter"):
+    for name in ("model", "radial", "centre_sigma", "scale", "refine", "loss", "f_scale", "max_iter", "outliers"):
         v = getattr(args, name, None)
         if v is not None:
             opts[name] = v
@@ -75,6 +75,9 @@ def add_fit_options(p):
     g.add_argument("--loss", choices=["linear", "huber", "cauchy"], help="robust loss on corner residuals")
     g.add_argument("--f-scale", type=float, metavar="PX", help="robust loss scale, px (default 1)")
     g.add_argument("--max-iter", type=int, help="LM iteration limit")
+    g.add_argument("--outliers", choices=["reject", "keep"],
+                   help="hmldc: 'reject' (default) sets aside corners beyond 4.5 robust standard deviations of "
+                        "their view and names them; 'keep' fits every corner")
     g.add_argument("--set", action="append", metavar="KEY=VALUE",
                    help="any other method option, e.g. --set variant=rational for fccm (repeatable)")
 

@@ -19,7 +19,7 @@ import numpy as np
 from ..estimation.pinhole import project_views
 from ..observations import Observations, View
 
-__all__ = ["K_SIGMA", "MAX_ROUNDS", "residuals", "flag", "without", "clean", "outlier_list"]
+__all__ = ["K_SIGMA", "MAX_ROUNDS", "residuals", "flag", "without", "clean", "outlier_list", "outlier_mask"]
 
 K_SIGMA = 4.5
 MAX_ROUNDS = 4
@@ -85,3 +85,15 @@ def outlier_list(obs: Observations, mask: np.ndarray, dist: np.ndarray) -> list[
     v, i = np.nonzero(mask)
     rows = [{"view": obs.views[a].name, "corner": int(b), "residual_px": float(dist[a, b])} for a, b in zip(v, i)]
     return sorted(rows, key=lambda r: -r["residual_px"])
+
+
+def outlier_mask(obs: Observations, listed) -> np.ndarray:
+    """The mask (V, N) of ``obs`` of the corners ``listed`` as :func:`outlier_list` names them
+    (views matched by name; views or corners not in ``obs`` are ignored)."""
+    mask = np.zeros((len(obs), obs.board.size), bool)
+    index = {n: i for i, n in enumerate(obs.names)}
+    for row in listed or []:
+        i, k = index.get(row.get("view")), row.get("corner")
+        if i is not None and isinstance(k, int) and 0 <= k < obs.board.size:
+            mask[i, k] = True
+    return mask

@@ -135,7 +135,7 @@ def _quiver(ax, q, r, exag, ref_px, *, color="C3", width=0.003, key=True):
     return Q
 
 
-def _fig_residuals_overall(sets, size, exag, ref_px, centre, keep):
+def _fig_residuals_overall(sets, size, exag, ref_px, centre, keep, marks=None):
     n = len(sets)
     fig = _figure(5.2 * n + 3.6, 3.9)
     axes = fig.subplots(1, n + 1, width_ratios=[1.35] * n + [1.0])
@@ -146,6 +146,8 @@ def _fig_residuals_overall(sets, size, exag, ref_px, centre, keep):
         if len(qt):
             _quiver(ax, qt, rt, exag, ref_px, color=colour, width=0.0025)
         ax.set_title(f"{label}: {len(q)} corners, RMS {_f(_rms(r), '.3g')} px", fontsize=10, loc="left")
+    if marks is not None and len(marks):
+        axes[0].plot(marks[:, 0], marks[:, 1], "x", color="red", ms=6, mew=1.5)
     ax = axes[n]
     for label, res, colour in sets:
         q, r = _stack(res)

@@ -181,10 +181,16 @@ def _section_residuals(c):
     n_views = sum(len(o) for _, o, _, _ in c.sets())
     s_all, keep_all = _stride(board, n_views, 6000)
     thin = f" (arrows: every {_ordinal(s_all)} corner along rows and columns)" if s_all > 1 else ""
-    out += _fig_html(_fig_residuals_overall(sets, size, exag, ref_px, c.model.centre, keep_all), "residual vectors",
+    marks = np.array([q for _, _, q in c.outliers]).reshape(-1, 2)
+    marked = (f" Red crosses: the {len(marks)} corners the fit set aside as outliers (not in any number of this "
+              "report)." if len(marks) else "")
+    out += _fig_html(_fig_residuals_overall(sets, size, exag, ref_px, c.model.centre, keep_all, marks=marks),
+                     "residual vectors",
                      f"Residual vectors of all corners{thin}, and their radial component against the distance "
                      "from the distortion centre: a systematic trend away from 0 means the radial model is of too "
-                     "low an order or the centre is off.")
+                     f"low an order or the centre is off.{marked}")
+    if c.outliers:
+        out += _outlier_table(c)
     entries = [(n, label, q, r) for label, _, _, res in c.sets() for n, (q, r) in res.items()]
     shown = entries
     if len(entries) > _MAX_SMALL_MULTIPLES:
@@ -198,6 +204,17 @@ def _section_residuals(c):
                      f"(a {ref_v:g} px residual is drawn {ref_v * exag_v:.0f} image pixels long); title: the view "
                      "and its RMS.")
     return out
+
+
+def _outlier_table(c):
+    listed = {(r["view"], r["corner"]): r["residual_px"] for r in c.diag.get("outliers", [])}
+    cols = c.obs.board.cols
+    rows = sorted(c.outliers, key=lambda o: -listed.get((o[0], o[1]), 0.0))
+    shown = [[_esc(n), f"{k} (row {k // cols}, col {k % cols})", f"({q[0]:.1f}, {q[1]:.1f})",
+              _f(listed.get((n, k)), ".2f")] for n, k, q in rows[:12]]
+    out = _note(f"{len(rows)} corners set aside as outliers (residual beyond the outlier threshold of their view; "
+                "<code>--outliers keep</code> fits them)" + (f"; the {len(shown)} largest:" if len(rows) > 12 else ":"))
+    return out + _table(["view", "corner", "observed px", "residual px"], shown, left=(0, 1))
 
 
 def _section_distortion(c):
@@ -472,7 +489,13 @@ def make_report(calib: Calibration, obs: Observations, *, test: Observations | N
         raise LenscalError("the report needs matplotlib: pip install 'lenscal[plots]'")
     t = _check_inputs(calib, obs, test, truth)
     paths, img_notes = _image_paths(images, obs.names + (test.names if test is not None else []))
+    from ..methods.outliers import outlier_mask, without
+    set_aside = outlier_mask(obs, calib.diagnostics.get("outliers"))
+    obs_all = obs
+    if set_aside.any():  # the corners the fit set aside: listed and marked, not in the metrics
+        obs = without(obs, set_aside)
     c = _Ctx(calib, obs, test, t)
+    c.outliers = [(v.name, int(k), v.corners[k]) for v, row in zip(obs_all.views, set_aside) for k in np.flatnonzero(row)]
     if calib.poses:
         unknown = [n for n in obs.names if n not in calib.poses]
         if unknown:
