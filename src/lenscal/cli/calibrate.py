@@ -5,6 +5,7 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
+from ..evaluation.coverage import coverage_advice, image_coverage
 from ..errors import InputError
 from .common import (add_detect_options, add_fit_options, check_alpha, check_output_dir, detect_from_args, fit_options,
                      selection_lines)
@@ -57,6 +58,7 @@ def _cmd_calibrate(args) -> int:
     print(f"{args.method}: {len(obs)} views, {sum(v.count for v in obs.views)} corners; "
           f"fit rms {fit.get('rms_px', float('nan')):.4f} px; centre ({d.centre[0]:.2f}, {d.centre[1]:.2f}); "
           + ", ".join(f"{k}={v:.6g}" for k, v in d.params().items()), file=sys.stderr)
+    print(coverage_advice(image_coverage(obs)), file=sys.stderr)
     for w in calib.diagnostics.get("warnings", []):
         print(f"warning: {w}", file=sys.stderr)
     print(f"wrote {args.output}", file=sys.stderr)

@@ -9,6 +9,7 @@ import warnings
 from pathlib import Path
 
 from ..errors import EstimationError, InputError, LenscalError
+from ..evaluation.coverage import coverage_advice, image_coverage
 from .common import OUTPUT_DIR_FILES, check_output_dir, fit_options
 from .images import undistort_files
 
@@ -137,6 +138,7 @@ def run_output_dir(args, obs, failures, calib) -> int:
     p = lambda s: print(s, file=sys.stderr)  # noqa: E731
     p(f"views: {len(obs)} of {n_img} images used ({sum(v.count for v in obs.views)} corners)"
       + (f"; {len(failures)} failed: " + ", ".join(Path(k).name for k in failures) if failures else ""))
+    p(coverage_advice(image_coverage(obs)))
     if te is not None:
         p(f"reprojection error ({args.method}, training views): RMS {te['rms_px']:.4f} px, "
           f"mean {te['mean_px']:.4f} px, max {te['max_px']:.4f} px")

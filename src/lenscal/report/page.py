@@ -11,6 +11,7 @@ from .._io import write_atomic
 from ..calibration import Calibration
 from ..errors import EstimationError, InputError, LenscalError
 from ..models import OpenCVModel, PolynomialModel
+from ..evaluation.coverage import MIN_REGION_FILL, REGION_NAMES, coverage_advice, image_coverage
 from ..observations import Observations
 from .analysis import (_cells, _check_inputs, _corner_effects, _exaggeration, _get, _has_K, _image_paths, _meaning,
                        _metrics, _residuals, _rms, _safe, _stack, _stride, _uncertainty, _view_for_path)
@@ -153,11 +154,24 @@ def _section_coverage(c):
                     "Left: every detected corner of every training view (one colour per view) with each view's "
                     "convex hull; dashed: test views; black: hull of all training corners. "
                     f"Right: training corners per cell of a {nxc}x{nyc} grid.")
+    cov = image_coverage(obs)
+    reach = ", ".join(f"{n} {_f(d, '.0f')}" for n, d in cov["reach_px"].items())
     out += _table(["coverage", "value"], [
         ["image area inside the hull of all training corners", f"{100 * hull_frac:.1f}%"],
         [f"cells ({nxc}x{nyc}) holding at least one corner", f"{100 * float((counts > 0).mean()):.1f}%"],
+        ["cells along the image border holding corners (corners there)",
+         f"{100 * cov['outer_band']['filled_fraction']:.1f}% ({cov['outer_band']['corners']})"],
         ["corner cells of the image holding corners", f"{sum(int(k > 0) for k in corner_cells)} of 4"],
+        ["distance px from each image corner to the nearest detected corner", reach],
         ["training corners (detected / board points x views)", f"{n_corners} / {obs.board.size * len(obs)}"]])
+    rows = [[_esc(REGION_NAMES[i][j]) + f": {100 * cov['regions'][REGION_NAMES[i][j]]:.0f}%" for j in range(3)]
+            for i in range(3)]
+    out += _note("Cells holding corners per ninth of the image (a region under "
+                 f"{100 * MIN_REGION_FILL:.0f}% lacks corners):")
+    out += _table(["left", "middle", "right"], rows, left=(0, 1, 2))
+    if cov["lacking"]:
+        out += _note("<b>" + _esc(coverage_advice(cov)) + "</b>")
+        c.warnings.append(coverage_advice(cov))
     if hull_frac < 0.5:
         c.warnings.append(f"the training boards cover only {100 * hull_frac:.0f}% of the image: the distortion "
                           "outside is extrapolated")
