@@ -3,32 +3,32 @@
 Candidates are the members of three families, each nested in its richest configuration:
 polynomial (radial 0-6, tangential, prism), rational (num 0-3 over den 1-3, tangential, prism)
 and fisheye (radial 0-4, tangential). Each candidate is scored by its **held-out reprojection
-error** in K-fold cross-validation over the views (folds interleaved: fold i = views i, i+K, ...):
-for every fold, the candidate's parameters fitted without the fold's views, and the fold's views
-re-posed with them, their residuals in the distorted image pooled over all folds.
+error** in leave-one-view-out cross-validation: for every view, the candidate's parameters
+fitted without it, the view re-posed with them, its residuals in the distorted image pooled over
+all views (per-view sums of squares kept for the standard errors).
 
 The folds are not refitted one by one. At a fitted member of a family, the normal equations of
 the family's richest model, every view's pose eliminated (:func:`lenscal.methods.refine.view_blocks`),
-give each candidate's fit without the fold's views and each held-out view's residual after its
-own pose step, to second order in the change of the parameters (one Gauss-Newton step on the
-global parameters: K, coefficients, centre; exact for a problem linear in them). The chosen
-candidate is then fitted in full from there and scored again at its own optimum, until the
-choice is stable. ``exact=True`` refits every candidate on every fold instead (slow; for
-checking the approximation).
+give each candidate's fit without a view and the held-out view's residual after its own pose
+step, to second order in the change of the parameters (one Gauss-Newton step on the global
+parameters: K, coefficients, centre; exact for a problem linear in them). ``benchmarks`` and the
+tests compare it with exact refits.
 
-Parsimony: a local search along each family's ladder from its base member (the paper's radial 2
-with tangential terms for the polynomial), fitting each member it moves to. It moves to a richer
-neighbour (one radial coefficient more, the thin prism) only when that lowers the held-out error
-by more than ``K_SE`` standard errors of the per-view differences (the simpler model unless the
-richer one is better by more than its standard error), to a simpler one when that lowers it at
-all, and stops where no neighbour may be reached; the families' choices then compete the same way,
-the simpler first. Only candidates whose undistortion is one-to-one over the whole
-image (:func:`lenscal.models.one_to_one.check_one_to_one`) may be chosen. Fewer views than the folds
-need (4): the Bayesian information criterion on the training residuals instead, said so in the
-result.
+Parsimony: a local search along each family's ladder from its base member (polynomial: the
+paper's radial 2 with tangential terms; rational 1/2; fisheye radial 3). At the current choice
+every member is scored about its fit; the search fits the neighbour (one coefficient more or
+less, the thin prism) that looks better at all, simplest first, and scores it at its own fit.
+The choice among the members fitted so far (:func:`_choose`) is the simplest unless a richer one
+is better by more than ``K_SE`` standard errors of the per-view differences; the search stops
+when no unvisited neighbour of the choice looks better. The families' choices then compete the
+same way. Only candidates whose undistortion is one-to-one over the whole image
+(:func:`lenscal.models.one_to_one.check_one_to_one`; coarse while searching, dense for the pick)
+may be chosen. Fewer views than cross-validation needs (``MIN_CV_VIEWS``): the Bayesian
+information criterion on the training residuals instead, said so in the result.
 
-The rational and fisheye families are tried when the polynomial family needs radial order 3 or
-more, or none of its members is one-to-one (a wide lens); the paper's lenses stay polynomial.
+The rational and fisheye families are tried, started from the polynomial choice's ideal image,
+when the polynomial family needs radial order ``WIDE_RADIAL`` (4) or more, or none of its members
+is one-to-one (a wide lens); the paper's lenses stay polynomial.
 """
 from __future__ import annotations
 

@@ -1,0 +1,101 @@
+"""Model selection (hmldc's model="auto"): the criterion, its second-order held-out scores
+against exact refits, parsimony, wide lenses, few views, forced models."""
+import numpy as np
+import pytest
+
+import lenscal
+from lenscal.estimation.poses import refine_poses
+from lenscal.evaluation import field_errors
+from lenscal.evaluation.synthetic import simulate
+from lenscal.methods import select as S
+from lenscal.methods.common import refine
+
+
+@pytest.fixture(scope="module")
+def hard():
+    return simulate("hard", 0.2, rng=11, n_train=8, n_test=4)
+
+
+@pytest.fixture(scope="module")
+def hard_sel(hard):
+    return S.select_model(hard.train, families=("polynomial",))
+
+
+def test_heldout_scores_match_exact_leave_one_view_out_refits(hard, hard_sel):
+    """The second-order held-out energy of a fitted member against refitting it without each view
+    and re-posing that view with the refit's K and distortion."""
+    obs = hard.train
+    c = hard_sel.chosen
+    rf = c.fitted
+    p3 = obs.board.object_points()
+    exact = []
+    for v in range(len(obs)):
+        keep = [i for i in range(len(obs)) if i != v]
+        sub = obs.subset([obs.names[i] for i in keep])
+        r = refine(sub, rf.model, rf.K, rf.rvecs[keep], rf.tvecs[keep])
+        q = obs.views[v].corners
+        mask = np.isfinite(q).all(1)
+        rv, tv, ok, failed, qp = refine_poses(r.model, r.K, p3, q[None], mask[None], rf.rvecs[v:v + 1],
+                                              rf.tvecs[v:v + 1])
+        d = qp[0][mask] - q[mask]
+        exact.append(float(np.sum(d ** 2)))
+    exact = np.array(exact)
+    assert c.heldout_sse.sum() == pytest.approx(exact.sum(), rel=0.05)
+    assert np.allclose(c.heldout_sse, exact, rtol=0.15)
+    assert c.heldout_sse.sum() > c.train_sse  # held out is harder than training
+
+
+def test_paper_lens_stays_low_order_and_near_the_paper_model(hard, hard_sel):
+    assert hard_sel.chosen.family == "polynomial" and hard_sel.chosen.config["radial"] <= 3
+    auto = lenscal.calibrate(hard.train)
+    paper = lenscal.calibrate(hard.train, radial=2)
+    e_auto, e_paper = field_errors(auto, hard)["image"]["rms_px"], field_errors(paper, hard)["image"]["rms_px"]
+    assert e_auto < 1.25 * e_paper
+    sel = auto.diagnostics["model_selection"]
+    assert sum(r["chosen"] for r in sel["candidates"]) == 1
+    assert "leave-one-view-out" in sel["criterion"]
+    assert "model_selection" not in paper.diagnostics
+
+
+def test_wide_lens_gets_a_wide_model(tmp_path):
+    sim = simulate("fisheye", 0.2, rng=5, n_train=10, n_test=4)
+    auto = lenscal.calibrate(sim.train)
+    chosen = auto.diagnostics["model_selection"]
+    assert chosen["family"] in ("rational", "fisheye") or chosen["config"].get("radial", 0) >= 4
+    paper = lenscal.calibrate(sim.train, radial=2)
+    assert field_errors(auto, sim)["train_region"]["rms_px"] < 0.5 * field_errors(paper, sim)["train_region"]["rms_px"]
+
+
+def test_richer_only_when_better_by_a_standard_error():
+    simple = S.Candidate("polynomial", {"radial": 1}, 3, heldout_sse=np.full(10, 1.0))
+    noisy = S.Candidate("polynomial", {"radial": 2}, 4, heldout_sse=np.array([0.5, 1.4] * 5))  # sum 9.5
+    clear = S.Candidate("polynomial", {"radial": 2}, 4, heldout_sse=np.full(10, 0.9))
+    assert not S._better(noisy, simple, 1000, True)
+    assert S._better(noisy, simple, 1000, True, k_se=0.0)
+    assert S._better(clear, simple, 1000, True)
+    assert S._choose([noisy, simple], 1000, True) is simple
+    assert S._choose([clear, simple], 1000, True) is clear
+
+
+def test_few_views_fall_back_to_bic(hard):
+    three = hard.train.subset(hard.train.names[:3])
+    calib = lenscal.calibrate(three)
+    sel = calib.diagnostics["model_selection"]
+    assert "information criterion" in sel["criterion"]
+    assert any("too few for cross-validation" in n for n in sel["notes"])
+
+
+def test_forced_overfit_model_is_questioned():
+    sim = simulate("soft", 0.5, rng=3, n_train=5, n_test=1, board=lenscal.Board(rows=6, cols=8, spacing=30))
+    calib = lenscal.calibrate(sim.train, radial=6, prism=True)
+    assert any("do not support" in w for w in calib.diagnostics.get("warnings", []))
+
+
+def test_ladder_and_neighbours_are_consistent():
+    for family in ("polynomial", "rational", "fisheye"):
+        members = S.ladder(family)
+        keys = {tuple(sorted(m.items())) for m in members}
+        for m in members:
+            for n in S.neighbours(family, m):
+                assert tuple(sorted(n.items())) in keys, (family, m, n)
+        assert S.BASE_MEMBER[family] in members
