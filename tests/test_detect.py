@@ -299,3 +299,44 @@ def test_real_opencv_stereo_left_agrees_with_opencv(shared_data):
     for v in obs.views:
         d = np.hypot(*(v.corners - refs[v.name]).T)  # same order as OpenCV's: no flip, in every view
         assert d.mean() < 0.3 and d.max() < 1.0, v.name
+
+
+def _occlude(img, q, mask):
+    """``img`` with a grey patch over the corners ``mask`` (and half a square around them)."""
+    out = img.copy()
+    pts = q[mask]
+    step = np.median(np.hypot(*np.diff(q.reshape(28, 40, 2), axis=1).reshape(-1, 2).T))
+    yy, xx = np.mgrid[:img.shape[0], :img.shape[1]]
+    cover = np.zeros(img.shape[:2], bool)
+    for u, v in pts:
+        cover |= np.hypot(xx - u, yy - v) < 0.8 * step
+    out[cover] = 128
+    return out
+
+
+def test_partial_board_when_corners_are_occluded(hard):
+    img, q = hard["flat"]
+    G = np.arange(1120).reshape(28, 40)
+    hole = np.isin(np.arange(1120), G[10:14, 15:20].ravel())
+    occluded = _occlude(img, q, hole)
+    r = detect_corners(occluded, 40, 28)
+    assert r.found and not r.complete, r.message
+    assert "partial board" in r.message
+    present = np.isfinite(r.corners).all(1)
+    assert not present[hole].any()          # nothing reported on the patch
+    assert present.sum() >= 1120 - 2 * hole.sum()
+    assert np.abs(r.corners[present] - q[present]).max() < 0.2  # no corner at a wrong place
+    assert not detect_corners(occluded, 40, 28, partial=False).found
+
+
+def test_partial_board_needs_its_outline(hard):
+    img, q = hard["flat"]
+    G = np.arange(1120).reshape(28, 40)
+    for hidden in (G[:, 0], G[:, :2]):  # the board's extent along a row is not seen: no partial board
+        r = detect_corners(_occlude(img, q, np.isin(np.arange(1120), hidden)), 40, 28, detectors=("grid",))
+        assert not r.found and r.count == 0
+    # the first row hidden under grey patches: whatever is reported is the right corner (within 1 px;
+    # corners at the patches' rims are biased, as with any occluder)
+    r = detect_corners(_occlude(img, q, np.isin(np.arange(1120), G[0])), 40, 28, detectors=("grid",))
+    ok = np.isfinite(r.corners).all(1)
+    assert np.abs(r.corners[ok] - q[ok]).max() < 1.0

@@ -16,7 +16,7 @@ from .lattice import _canonical
 from .saddles import _as_float_gray, _as_u8
 from .subpixel import _check_pattern, _drop_outliers, _global_outliers, _Refiner, _reject_runaways, _xness
 
-__all__ = ["DetectionResult", "detect_corners", "draw_corners", "DETECTORS"]
+__all__ = ["DetectionResult", "detect_corners", "draw_corners", "DETECTORS", "PARTIAL_MIN_FRACTION"]
 
 
 DETECTORS = ("grid", "sb", "classic")
@@ -32,7 +32,8 @@ _CLASSIC_FLAGS = cv2.CALIB_CB_ADAPTIVE_THRESH | cv2.CALIB_CB_NORMALIZE_IMAGE
 class DetectionResult:
     """Corners of one image: ``corners`` (rows*cols, 2) row-major, NaN where not found.
 
-    ``found`` is True when every corner was found; ``method`` names the detector that found the
+    ``found`` is True when every corner was found, or (``partial``) the board was identified with
+    a few corners missing (``complete`` tells them apart); ``method`` names the detector that found the
     board (``"grid"``, ``"sb"``, ``"classic"``; ``"+refine"`` when our sub-pixel refinement ran)
     or ``"none"``; ``message`` says what happened (why not found, corners left unrefined, ...)."""
 
@@ -49,6 +50,12 @@ class DetectionResult:
     def count(self) -> int:
         """Number of corners found."""
         return int(np.all(np.isfinite(self.corners), axis=1).sum())
+
+    @property
+    def complete(self) -> bool:
+        """Every corner of the board found (``found`` may also be a partial board, see
+        :func:`detect_corners`'s ``partial``)."""
+        return self.count == self.rows * self.cols
 
 
 def _opencv_find(finder, u8, cols, rows, flags):
@@ -78,8 +85,19 @@ def _opencv_classic(u8, cols, rows):
     return c.reshape(rows, cols, 2).astype(np.float64)
 
 
+PARTIAL_MIN_FRACTION = 0.9   # a partial board keeps at least this share of its corners
+PARTIAL_SKIP_FALLBACKS = 0.98  # the grid detector's partial board this complete: OpenCV's are not tried
+
+
+def _outline_seen(G) -> bool:
+    """Each of the four border lines of the board grid (rows, cols, 2) at least half present: the
+    board's extent is seen, so no corner index can be off by a row or a column."""
+    ok = np.isfinite(G[..., 0])
+    return min(ok[0].mean(), ok[-1].mean(), ok[:, 0].mean(), ok[:, -1].mean()) >= 0.5
+
+
 def detect_corners(image, cols: int, rows: int, *, refine: bool = True,
-                   detectors=DETECTORS) -> DetectionResult:
+                   detectors=DETECTORS, partial: bool = True) -> DetectionResult:
     """Find the ``cols x rows`` inner corners of a chessboard in ``image``.
 
     image: a 2-D grey or 3-channel (BGR) array (uint8, uint16 or float grey levels), or a path.
@@ -90,6 +108,12 @@ def detect_corners(image, cols: int, rows: int, *, refine: bool = True,
     detectors: the detectors to try, in order, until one gives a complete board: ``"grid"``
         (ours), ``"sb"`` (cv2.findChessboardCornersSB), ``"classic"`` (cv2.findChessboardCorners
         + cornerSubPix). A board that loses corners in the checks counts as incomplete.
+    partial: when no detector completes the board, return the grid detector's board with the
+        corners it could not place or verify as NaN, if it holds at least ``PARTIAL_MIN_FRACTION``
+        of them and its outline is seen (every border line half present); ``found`` is then True
+        and ``complete`` False (strongly foreshortened views with squares of 3-4 px). With a
+        partial board of ``PARTIAL_SKIP_FALLBACKS`` of the corners, OpenCV's detectors (seconds
+        on such views, rarely better) are not tried.
 
     Returns a :class:`DetectionResult`; corners are row-major (entry ``r*cols + c`` = board point
     ``(c, r)``) in the canonical orientation described in the module docstring. When no detector
@@ -97,10 +121,10 @@ def detect_corners(image, cols: int, rows: int, *, refine: bool = True,
     """
     with warnings.catch_warnings():  # NaN = "not placed" throughout: empty-slice means are expected
         warnings.simplefilter("ignore", RuntimeWarning)
-        return _detect_corners(image, cols, rows, refine=refine, detectors=detectors)
+        return _detect_corners(image, cols, rows, refine=refine, detectors=detectors, partial=partial)
 
 
-def _detect_corners(image, cols, rows, *, refine, detectors):
+def _detect_corners(image, cols, rows, *, refine, detectors, partial=True):
     t0 = time.perf_counter()
     cols, rows = _check_pattern(cols, rows)
     g = _as_float_gray(image)
@@ -113,11 +137,16 @@ def _detect_corners(image, cols, rows, *, refine, detectors):
     refiner = _Refiner(g)
     reasons = []
     u8 = None
+    best_partial = None  # (q, count, method) of the grid detector's incomplete board
     for d in detectors:
         if d == "grid":
             G, why = _grid_detect(g, cols, rows, refiner)
             if G is None or np.isnan(G).any():
                 reasons.append(f"grid: {why}")
+                if partial and G is not None and refine:
+                    best_partial = _partial_board(G, refiner, (w, h))
+                    if best_partial is not None and best_partial[1] >= PARTIAL_SKIP_FALLBACKS * n:
+                        break
                 continue
         else:
             if u8 is None:
@@ -143,9 +172,33 @@ def _detect_corners(image, cols, rows, *, refine, detectors):
                                    time.perf_counter() - t0)
         reasons.append(f"{d}: found, but {n - count} of {n} corners failed the checks "
                        f"({lost} after refinement, {int(out.sum())} outside the image)")
+        if partial and d == "grid" and refine and count >= PARTIAL_MIN_FRACTION * n and _outline_seen(
+                q.reshape(rows, cols, 2)) and (best_partial is None or count > best_partial[1]):
+            best_partial = (q, count)
+    if best_partial is not None:
+        q, count = best_partial
+        return DetectionResult(q, True, "grid+refine", f"partial board: {n - count} of {n} corners not found ("
+                               + "; ".join(reasons) + ")", cols, rows, (w, h), time.perf_counter() - t0)
     return DetectionResult(np.full((n, 2), np.nan), False, "none",
                            "board not found (" + "; ".join(reasons) + ")", cols, rows, (w, h),
                            time.perf_counter() - t0)
+
+
+def _partial_board(G, refiner, size):
+    """The grid detector's incomplete board (rows, cols, 2) canonically ordered, refined and
+    checked: ``(q (N, 2), count)`` if it keeps ``PARTIAL_MIN_FRACTION`` of the corners inside the
+    image and its outline is seen, else None."""
+    w, h = size
+    rows, cols = G.shape[:2]
+    G, _ = _refine_and_check(_canonical(G, refiner.g), refiner, "grid")
+    q = G.reshape(-1, 2)
+    out = np.all(np.isfinite(q), axis=1) & ((q[:, 0] < -0.5) | (q[:, 1] < -0.5) |
+                                            (q[:, 0] > w - 0.5) | (q[:, 1] > h - 0.5))
+    q[out] = np.nan
+    count = int(np.all(np.isfinite(q), axis=1).sum())
+    if count < PARTIAL_MIN_FRACTION * rows * cols or not _outline_seen(q.reshape(rows, cols, 2)):
+        return None
+    return q, count
 
 
 def _refine_and_check(G, refiner, detector):
