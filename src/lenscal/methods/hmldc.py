@@ -12,7 +12,7 @@ import time
 import numpy as np
 
 from ..calibration import Calibration
-from ..errors import InputError
+from ..errors import EstimationError, InputError
 from ..observations import Observations
 from .._checks import check_int
 from ..models.one_to_one import check_one_to_one
@@ -20,7 +20,7 @@ from .common import (finish, fit_full, fit_summary, initial_model, model_config,
                      record_refinement)
 from .common import refine as refine_stage
 from .outliers import K_SIGMA, clean, outlier_list, without
-from .select import BASE_MEMBER, check_support, describe, select_model
+from .select import BASE_MEMBER, check_support, describe, fit_from_anchor, select_model
 from .fit import fit_homography_constrained, theta_uncertainty
 from .validate import method_entry
 
@@ -124,10 +124,12 @@ def hmldc(obs: Observations, *, model="auto", radial=None, tangential=None, pris
             check_one_to_one(rf.model, obs.image_size, observed=without(obs, mask).corners().reshape(-1, 2))
         warnings = list(sel.notes)
     else:
+        def fit_forced():
+            return fit_forced_model(obs, family, config, template, scale, ro)
         if reject:
-            rf, mask, dist = clean(obs, lambda: fit_full(obs, template, **ro)[0], refit)
+            rf, mask, dist = clean(obs, fit_forced, refit)
         else:
-            rf = fit_full(obs, template, **ro)[0]
+            rf = fit_forced()
         one = check_one_to_one(rf.model, obs.image_size, observed=observed)
         warnings = [] if one.ok else [f"the {describe(family, config)} model is not one-to-one over the image: "
                                       f"{one.reason}; undistorted images and points there are wrong"]
@@ -151,6 +153,24 @@ def hmldc(obs: Observations, *, model="auto", radial=None, tangential=None, pris
         diag["warnings"] = warnings
     record_refinement(diag, rf, obs, fix_centre)
     return finish(obs, rf.model, rf.K, rf.rvecs, rf.tvecs, "hmldc", options, diag, t0)
+
+
+ANCHOR_MEMBER = {"radial": 4, "tangential": True, "prism": False}  # the polynomial start of a forced wide family
+
+
+def fit_forced_model(obs, family, config, template, scale, refine_options):
+    """A forced model's full refinement: the polynomial from its closed form; a wide family
+    (rational, fisheye) from a polynomial anchor (radial 4, :func:`fit_from_anchor`, as the
+    selection starts it), from its own closed form only if that fails. From the closed form alone a
+    fisheye of radial order 3-4 ends in a far worse minimum on a division lens (field error 37 px
+    vs 0.25 from the anchor, ``simulate("division", 0.3, rng=0)``)."""
+    if family != "polynomial":
+        try:
+            anchor = fit_full(obs, model_template(obs, "polynomial", ANCHOR_MEMBER, scale), **refine_options)[0]
+            return fit_from_anchor(obs, family, config, anchor, scale=scale, **refine_options)
+        except EstimationError:
+            pass
+    return fit_full(obs, template, **refine_options)[0]
 
 
 def _homography_constrained(obs, template, options, t0, *, fix_centre, centre_sigma, loss, f_scale, max_iter):

@@ -44,7 +44,7 @@ from .common import fit_full, model_template, refine
 from .fit import _valley_parameterisation, fit_closed_form
 from .refine import view_blocks
 
-__all__ = ["select_model", "Selection", "ladder", "neighbours", "describe", "check_support", "RICHEST", "BASE_MEMBER",
+__all__ = ["select_model", "fit_from_anchor", "Selection", "ladder", "neighbours", "describe", "check_support", "RICHEST", "BASE_MEMBER",
            "MIN_CV_VIEWS"]
 
 RICHEST = {"polynomial": {"radial": 6, "tangential": True, "prism": True},
@@ -317,6 +317,20 @@ _NOT_FITTED = OneToOne(ok=False, grid_step_px=0.0, n_points=0, outside_fraction=
                        max_roundtrip_px=float("inf"), region=None, reason="its full fit failed")
 
 
+def fit_from_anchor(obs, family, config, anchor, *, scale="auto", **refine_options):
+    """``family``'s member ``config`` fitted from a fitted polynomial ``anchor`` (FullRefinement):
+    its closed form on the pairs observed corner -> anchor-undistorted corner, then the full
+    refinement from the anchor's K and poses. The start of the wide families: their own closed
+    form from homographies alone is poor on a wide lens, and the refinement from it can end in a
+    far worse minimum. A failure -> EstimationError."""
+    observed = obs.corners().reshape(-1, 2)
+    q = observed[np.all(np.isfinite(observed), 1)]
+    template = make_model(family, centre=anchor.model.centre, scale=model_template(obs, family, config, scale).scale,
+                          **config)
+    m0 = fit_closed_form(q, anchor.model.undistort(q), template)
+    return refine(obs, m0, anchor.K, anchor.rvecs, anchor.tvecs, **refine_options)
+
+
 def select_model(obs, *, scale="auto", refine_options=None, families=("polynomial", "rational", "fisheye"),
                  base=None) -> Selection:
     """Choose and fit the distortion model of ``obs`` (see the module docstring).
@@ -351,16 +365,9 @@ def select_model(obs, *, scale="auto", refine_options=None, families=("polynomia
         return rf
 
     def start_from(family, config, anchor):
-        """A wide family's first member, fitted from the polynomial's ideal image (its closed form on
-        the pairs observed corner -> polynomial-undistorted corner, then the full refinement from the
-        polynomial's K and poses); from scratch when there is no polynomial fit or that fails."""
         if anchor is not None:
-            q = observed[np.all(np.isfinite(observed), 1)]
-            template = make_model(family, centre=anchor.model.centre, scale=model_template(obs, family, config,
-                                                                                              scale).scale, **config)
             try:
-                m0 = fit_closed_form(q, anchor.model.undistort(q), template)
-                return refine(obs, m0, anchor.K, anchor.rvecs, anchor.tvecs, **refine_options)
+                return fit_from_anchor(obs, family, config, anchor, scale=scale, **refine_options)
             except EstimationError:
                 pass
         return fit(family, config)
