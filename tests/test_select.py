@@ -99,3 +99,22 @@ def test_ladder_and_neighbours_are_consistent():
             for n in S.neighbours(family, m):
                 assert tuple(sorted(n.items())) in keys, (family, m, n)
         assert S.BASE_MEMBER[family] in members
+
+
+def test_no_valid_candidate_is_an_estimation_failure(hard, monkeypatch, tmp_path, capsys):
+    from lenscal.cli import main
+    from lenscal.models.one_to_one import OneToOne
+    from lenscal.observations import save_observations
+
+    def folds(model, size, **kw):
+        return OneToOne(ok=False, grid_step_px=1.0, n_points=1, outside_fraction=0.0, fold_fraction=0.5,
+                        max_roundtrip_px=0.0, region="the top-left corner", reason="folds over 50% of the image")
+    monkeypatch.setattr(S, "check_one_to_one", folds)
+    obs = hard.train.subset(hard.train.names[:5])
+    with pytest.raises(lenscal.EstimationError, match="no candidate model is valid: polynomial: .*folds"):
+        lenscal.calibrate(obs)
+    save_observations(obs, tmp_path / "obs.json")
+    assert main(["calibrate", "--observations", str(tmp_path / "obs.json"), "--output", str(tmp_path / "m.json")]) == 1
+    err = capsys.readouterr().err
+    assert "no candidate model is valid" in err and "Traceback" not in err
+    assert not (tmp_path / "m.json").exists()
