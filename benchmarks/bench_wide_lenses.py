@@ -17,8 +17,10 @@ of an ideal image is equally pinhole), px RMS, over
 - ``boards``: the pixels of a 65 x 49 grid inside the convex hull of the training corners (the
   homography fitted there).
 
-Points where a model's undistortion fails (no converged inverse, beyond its domain) are left out
-and counted. Methods: lenscal's default (``lenscal.calibrate(obs)``, the model chosen from the
+Points where a model's undistortion fails (no converged inverse, beyond its domain) are counted;
+the RMS is given over the points every method undistorts (the fair comparison: OpenCV's inverses
+fail at the corners of wide images, and scored without them a model looks better than it is) and
+over each method's own points. Methods: lenscal's default (``lenscal.calibrate(obs)``, the model chosen from the
 data); every fixed lenscal model of :data:`FIXED`; OpenCV's ``cv2.calibrateCamera`` with 5
 coefficients, rational (8), rational + thin prism (12), and ``cv2.fisheye.calibrate`` (as in
 ``bench_heldout_real.py``: criteria 1000 iterations / 1e-14, fisheye started from the
@@ -62,13 +64,17 @@ class _Undistort:
 
 
 def field(undistort_model, truth, size, region):
+    """Per place ("image", "boards"): the residual distance px at every point (NaN where the model
+    fails), the RMS over the points it undistorts and their failures."""
     out = {}
     for name, pts in (("image", image_grid(size)), ("boards", region)):
         try:
             fe = field_error(undistort_model, truth, size, points=pts)
-            out[name] = {"rms": fe["rms"], "failed": fe["failed"], "points": len(pts)}
+            d = np.hypot(fe["residual"][:, 0], fe["residual"][:, 1])
+            out[name] = {"rms": fe["rms"], "failed": fe["failed"], "points": len(pts), "d": d.tolist()}
         except Exception as e:  # noqa: BLE001 - a failed model is a result
-            out[name] = {"rms": None, "failed": len(pts), "points": len(pts), "error": str(e)}
+            out[name] = {"rms": None, "failed": len(pts), "points": len(pts), "error": str(e),
+                         "d": [float("nan")] * len(pts)}
     return out
 
 
@@ -90,19 +96,29 @@ def run_one(level, sigma, seed):
             c = lenscal.calibrate(sim.train, **opts)
             rows[name] = field(c.distortion, truth, size, region)
         except lenscal.LenscalError as e:
-            rows[name] = {"image": {"rms": None}, "boards": {"rms": None}, "error": str(e)}
+            rows[name] = {"image": {"rms": None, "d": None}, "boards": {"rms": None, "d": None}, "error": str(e)}
     for name, flags in OPENCV.items():
         try:
             fit = fit_fisheye if flags is None else fit_opencv(flags)
             _, und, _ = fit(sim.train)
             rows[name] = field(_Undistort(und), truth, size, region)
         except Exception as e:  # noqa: BLE001
-            rows[name] = {"image": {"rms": None}, "boards": {"rms": None}, "error": str(e)}
+            rows[name] = {"image": {"rms": None, "d": None}, "boards": {"rms": None, "d": None}, "error": str(e)}
+    # the points every method undistorts: the fair comparison (a model that fails at the image
+    # corners would else be scored without them)
+    for where in ("image", "boards"):
+        ds = [np.asarray(r[where]["d"], float) for r in rows.values() if r[where].get("d") is not None]
+        common = np.all([np.isfinite(d) for d in ds], axis=0)
+        for r in rows.values():
+            d = r[where].get("d")
+            r[where]["rms_common"] = (float(np.sqrt(np.mean(np.asarray(d)[common] ** 2))) if d is not None
+                                      and common.any() else None)
+            r[where]["common_points"] = int(common.sum())
     return rows
 
 
-def _mean(runs, method, where):
-    v = [r[method][where]["rms"] for r in runs]
+def _mean(runs, method, where, key="rms_common"):
+    v = [r[method][where][key] for r in runs]
     return None if any(x is None for x in v) else float(np.mean(v))
 
 
@@ -115,12 +131,16 @@ def summarise(level, sigma, runs):
     fixed = [m for m in methods if m in FIXED]
     cv = [m for m in methods if m in OPENCV]
     print(f"\n### {level}, sigma {sigma} px ({len(runs)} seeds)\n")
-    print("| method | field RMS px, whole image | failed pts | field RMS px, inside the boards | failed pts |")
-    print("|---|---|---|---|---|")
+    print("| method | whole image: RMS px, common points | own points | failed | inside the boards: RMS px, "
+          "common points | own points | failed |")
+    print("|---|---|---|---|---|---|---|")
     f = lambda x: "fails" if x is None else f"{x:.4f}"  # noqa: E731
     for m in methods:
-        print(f"| {m} | {f(_mean(runs, m, 'image'))} | {_failed(runs, m, 'image')} | "
-              f"{f(_mean(runs, m, 'boards'))} | {_failed(runs, m, 'boards')} |")
+        print(f"| {m} | {f(_mean(runs, m, 'image'))} | {f(_mean(runs, m, 'image', 'rms'))} | "
+              f"{_failed(runs, m, 'image')} | {f(_mean(runs, m, 'boards'))} | {f(_mean(runs, m, 'boards', 'rms'))} | "
+              f"{_failed(runs, m, 'boards')} |")
+    pts = {w: int(np.mean([r["lenscal default"][w]["common_points"] for r in runs])) for w in ("image", "boards")}
+    print(f"\ncommon points (mean per seed): image {pts['image']} of 825, boards {pts['boards']}")
     chosen = {}
     for r in runs:
         chosen[r["lenscal default"]["chosen"]] = chosen.get(r["lenscal default"]["chosen"], 0) + 1
@@ -155,6 +175,11 @@ def main(argv=None):
             results[f"{level} {sigma}"] = {"summary": summarise(level, sigma, runs), "runs": runs}
             sys.stdout.flush()
     if a.json:
+        for res in results.values():  # the per-point distances stay out of the file
+            for run in res["runs"]:
+                for r in run.values():
+                    for w in ("image", "boards"):
+                        r[w].pop("d", None)
         a.json.write_text(json.dumps(results, indent=1, default=float))
 
 

@@ -15,20 +15,25 @@ parameters: K, coefficients, centre; exact for a problem linear in them). ``benc
 tests compare it with exact refits.
 
 Parsimony: a local search along each family's ladder from its base member (polynomial: the
-paper's radial 2 with tangential terms; rational 1/2; fisheye radial 3). At the current choice
-every member is scored about its fit; the search fits the neighbour (one coefficient more or
-less, the thin prism) that looks better at all, simplest first, and scores it at its own fit.
-The choice among the members fitted so far (:func:`_choose`) is the simplest unless a richer one
-is better by more than ``K_SE`` standard errors of the per-view differences; the search stops
-when no unvisited neighbour of the choice looks better. The families' choices then compete the
-same way. Only candidates whose undistortion is one-to-one over the whole image
-(:func:`lenscal.models.one_to_one.check_one_to_one`; coarse while searching, dense for the pick)
-may be chosen. Fewer views than cross-validation needs (``MIN_CV_VIEWS``): the Bayesian
-information criterion on the training residuals instead, said so in the result.
+paper's radial 2 with tangential terms; rational 1/2; fisheye radial 3). At every fitted member all
+members are scored about its fit; the search fits the unvisited neighbour of a fitted member (one
+coefficient more or less, the thin prism) that looks better than the current choice, the most
+promising first, and scores it at its own fit; in the wide families, whose base members are richer
+than many lenses need, it also fits simpler neighbours the margin does not reject. The choice
+among the members fitted so far (:func:`_choose`) is the simplest unless a richer one is better by
+more than ``K_SE`` standard errors of the per-view differences; among members with as many
+coefficients, the fisheye family's first on a wide lens (held-out views cannot see the image
+corners, where the families part; a fisheye lens's projection is that family's), the polynomial's
+otherwise. The families' choices then compete the same way. Only candidates whose undistortion is
+one-to-one over the whole image (:func:`lenscal.models.one_to_one.check_one_to_one`; coarse while
+searching, dense for the pick) may be chosen. Fewer views than ``MIN_CV_VIEWS`` (6; leave-one-out
+on 3-4 training views is too noisy to rank models): the Bayesian information criterion on the
+training residuals instead, said so in the result.
 
 The rational and fisheye families are tried, started from the polynomial choice's ideal image,
-when the polynomial family needs radial order ``WIDE_RADIAL`` (4) or more, or none of its members
-is one-to-one (a wide lens); the paper's lenses stay polynomial.
+when the polynomial family needs radial order ``WIDE_RADIAL`` (4) or more, when the corners seen
+reach ``WIDE_HALF_ANGLE`` (45 deg) from the optical axis (:func:`data_half_angle`), or when none of
+the polynomial members is one-to-one (a wide lens); the paper's lenses stay polynomial.
 """
 from __future__ import annotations
 
@@ -45,7 +50,7 @@ from .fit import _valley_parameterisation, fit_closed_form
 from .refine import view_blocks
 
 __all__ = ["select_model", "fit_from_anchor", "Selection", "ladder", "neighbours", "describe", "check_support", "RICHEST", "BASE_MEMBER",
-           "MIN_CV_VIEWS"]
+           "MIN_CV_VIEWS", "data_half_angle"]
 
 RICHEST = {"polynomial": {"radial": 6, "tangential": True, "prism": True},
            "rational": {"num": 3, "den": 3, "tangential": True, "prism": True},
@@ -54,10 +59,26 @@ RICHEST = {"polynomial": {"radial": 6, "tangential": True, "prism": True},
 BASE_MEMBER = {"polynomial": {"radial": 2, "tangential": True, "prism": False},
                "rational": {"num": 1, "den": 2, "tangential": True, "prism": False},
                "fisheye": {"radial": 3, "tangential": True}}
-MIN_CV_VIEWS = 4   # each training split keeps at least 3 views
+MIN_CV_VIEWS = 6   # each training split keeps at least 5 views
+MIN_SUPPORT_VIEWS = 4  # a forced model is questioned by leave-one-view-out from 4 views (a warning only)
 MAX_STEPS = 8     # refits along a family's ladder
 WIDE_RADIAL = 4    # a polynomial choice of this radial order or more tries the wide families
 K_SE = 1.0         # a richer model must lower the held-out error by this many standard errors
+WIDE_HALF_ANGLE = 45.0  # deg: corners seen this far from the optical axis try the wide families
+
+
+def data_half_angle(obs, rf) -> float:
+    """The largest angle (deg) from the optical axis of the observed corners, by the fitted
+    refinement ``rf`` (its undistortion, principal point and focal length): 20-35 deg on the
+    paper's lenses and narrow real lenses, 50-70 deg on the simulated wide lenses, the GoPro and
+    the fisheye data sets."""
+    q = obs.corners().reshape(-1, 2)
+    q = q[np.all(np.isfinite(q), 1)]
+    u = rf.model.undistort(q)
+    r = np.hypot(u[:, 0] - rf.K[0, 2], u[:, 1] - rf.K[1, 2])
+    f = float(np.sqrt(abs(rf.K[0, 0] * rf.K[1, 1])))
+    r = r[np.isfinite(r)]
+    return float(np.degrees(np.arctan(r.max() / f))) if r.size and f > 0 else 90.0
 
 
 def ladder(family) -> list[dict]:
@@ -270,6 +291,11 @@ def _better(rich, simple, n_obs, with_cv, k_se=None):
     return bool(bic(rich) < bic(simple))
 
 
+def _sse(c, with_cv):
+    """The score the search ranks by: held-out (cross-validation) or training energy, px^2."""
+    return float(c.heldout_sse.sum()) if with_cv else float(c.train_sse)
+
+
 def _further(family, base, step):
     """The member one step beyond ``step`` in the direction from ``base`` to it (None at the end)."""
     nxt = dict(step)
@@ -291,10 +317,12 @@ def _move_ok(to, cur, n_obs, with_cv):
     return _better(to, cur, n_obs, with_cv, k_se=0.0)
 
 
-def _choose(cands, n_obs, with_cv):
+def _choose(cands, n_obs, with_cv, prefer=None):
     """Among admissible candidates (e.g. each family's choice): the simplest, replaced by a richer
-    one (in order of coefficients) whenever that one is better (:func:`_better`)."""
-    order = sorted(cands, key=lambda c: (c.n_coeffs, c.heldout_sse.sum() if c.heldout_sse is not None else c.train_sse))
+    one (in order of coefficients) whenever that one is better (:func:`_better`). Among equally
+    many coefficients the ``prefer``-red family comes first (then the lower error)."""
+    order = sorted(cands, key=lambda c: (c.n_coeffs, c.family != prefer,
+                                         c.heldout_sse.sum() if c.heldout_sse is not None else c.train_sse))
     cur = order[0]
     for c in order[1:]:
         if _better(c, cur, n_obs, with_cv):
@@ -374,12 +402,13 @@ def select_model(obs, *, scale="auto", refine_options=None, families=("polynomia
 
     def run_family(family, config, rf):
         """The family's choice, fitted in full (None: no admissible member): a local search along
-        its ladder from the fitted ``config``. At the current choice every member is scored (second
-        order about its fit); the search visits the neighbour (:func:`neighbours`) that looks
-        better, the simplest first, fits it in full from its estimate and scores it at its own fit;
-        the choice among the members fitted so far is :func:`_choose`'s (the simpler unless the
-        richer is better by the margin), from their own scores. It stops when no unvisited
-        neighbour of the choice looks better."""
+        its ladder from the fitted ``config``. At each fitted member every member is scored (second
+        order about its fit); the search visits the unvisited neighbour (:func:`neighbours`) of any
+        fitted member that looks better than the current choice (in the wide families also a
+        simpler one not worse by the margin), the most promising first, fits it in full from its
+        estimate and scores it at its own fit; the choice among the members fitted so far is
+        :func:`_choose`'s (the simpler unless the richer is better by the margin), from their own
+        scores. It stops when no such neighbour is left, or after ``MAX_STEPS`` fits."""
         def key(cfg):
             return (family, tuple(sorted(cfg.items())))
         own = {}      # member key -> its Candidate scored at its own fit
@@ -395,27 +424,38 @@ def select_model(obs, *, scale="auto", refine_options=None, families=("polynomia
             if not own:
                 return None
             best = _choose(list(own.values()), n_obs, with_cv)
-            here = at[best.key]
-            # the choice's neighbours not visited yet; one that is not one-to-one is replaced by the
-            # next member in the same direction (a member may fold where the next does not)
-            moves = []
-            for c in neighbours(family, best.config):
-                for _ in range(3):
-                    k = key(c)
-                    if k not in here or k in at:
-                        break
-                    if _admissible(here[k], obs, observed):
-                        moves.append(here[k])
-                        break
-                    c = _further(family, best.config, c)
-                    if c is None:
-                        break
-            looks = [c for c in moves if _better(c, best, n_obs, with_cv, k_se=0.0)]
-            looks.sort(key=lambda c: (c.n_coeffs > best.n_coeffs, c.heldout_sse.sum() if with_cv else c.train_sse))
+            # the unvisited neighbours of every member fitted so far, each scored about the fit it
+            # neighbours (the lowest estimate when several); one that is not one-to-one is replaced
+            # by the next member in the same direction (a member may fold where the next does not)
+            moves = {}
+            for m in own.values():
+                here = at[m.key]
+                for c in neighbours(family, m.config):
+                    for _ in range(3):
+                        k = key(c)
+                        if k not in here or k in at:
+                            break
+                        if _admissible(here[k], obs, observed):
+                            e = here[k]
+                            if k not in moves or _sse(e, with_cv) < _sse(moves[k][0], with_cv):
+                                moves[k] = (e, m)
+                            break
+                        c = _further(family, m.config, c)
+                        if c is None:
+                            break
+            moves = list(moves.values())
+            # better at all; in the wide families also simpler and not worse by the margin: their
+            # base members are richer than many lenses need (the polynomial's is the paper's model,
+            # which it leaves only for a member that looks better: at high noise on the paper's hard
+            # lens the simpler radial 1 is within the margin and 20 % worse over the image)
+            looks = [(c, m) for c, m in moves if _better(c, best, n_obs, with_cv, k_se=0.0)
+                     or (family != "polynomial" and c.n_coeffs < best.n_coeffs
+                         and not _better(best, c, n_obs, with_cv))]
+            looks.sort(key=lambda cm: _sse(cm[0], with_cv))  # the most promising first
             visited = None
-            for c in looks:
-                try:  # fit the neighbour in full from its second-order estimate about the choice
-                    rf_c = fit(family, c.config, start=(c.model, c.start_K, best.fitted.rvecs, best.fitted.tvecs))
+            for c, m in looks:
+                try:  # fit the neighbour in full from its second-order estimate about its fitted neighbour
+                    rf_c = fit(family, c.config, start=(c.model, c.start_K, m.fitted.rvecs, m.fitted.tvecs))
                 except EstimationError as e:
                     c.note = f"its full fit failed: {e}"
                     c.one_to_one = _NOT_FITTED
@@ -435,7 +475,8 @@ def select_model(obs, *, scale="auto", refine_options=None, families=("polynomia
         chosen["polynomial"] = run_family("polynomial", config, rf)
     wide = [f for f in families if f != "polynomial"]
     poly = chosen.get("polynomial")
-    if poly is not None and poly.config["radial"] < WIDE_RADIAL:
+    wide_lens = poly is None or data_half_angle(obs, poly.fitted) >= WIDE_HALF_ANGLE
+    if poly is not None and poly.config["radial"] < WIDE_RADIAL and not wide_lens:
         wide = []
     anchor = poly.fitted if poly is not None else None
     for family in wide:
@@ -450,8 +491,9 @@ def select_model(obs, *, scale="auto", refine_options=None, families=("polynomia
             reasons[family] = ("no member is one-to-one over the image" +
                                (f" (e.g. {bad[0].name}: {bad[0].one_to_one.reason})" if bad else ""))
     finalists = [c for c in chosen.values() if c is not None]
+    prefer = "fisheye" if wide_lens else "polynomial"
     while finalists:
-        pick = _choose(finalists, n_obs, with_cv)  # each finalist is fitted; the dense check decides
+        pick = _choose(finalists, n_obs, with_cv, prefer)  # each finalist is fitted; the dense check decides
         if _admissible(pick, obs, observed, dense=True):
             break
         reasons[pick.family] = f"{pick.name}: {pick.one_to_one.reason}"
@@ -469,7 +511,7 @@ def check_support(obs, rf, family, config) -> str | None:
     simpler member of the family nested in ``config`` predicts them better by more than the
     standard error of the per-view differences (the data do not support them), else None."""
     V = len(obs)
-    if V < MIN_CV_VIEWS:
+    if V < MIN_SUPPORT_VIEWS:
         return None
     fold_of, n_folds = _folds(V)
     try:
