@@ -17,8 +17,8 @@ tests compare it with exact refits.
 Parsimony: a local search along each family's ladder from its base member (polynomial: the
 paper's radial 2 with tangential terms; rational 1/2; fisheye radial 3). At every fitted member all
 members are scored about its fit; the search fits the unvisited neighbour of a fitted member (one
-coefficient more or less, the thin prism) that looks better than the current choice, the most
-promising first, and scores it at its own fit; in the wide families, whose base members are richer
+coefficient more or less, the thin prism) that looks better than the current choice, simpler
+ones first (the rule below can only choose a member that was fitted), and scores it at its own fit; in the wide families, whose base members are richer
 than many lenses need, it also fits simpler neighbours the margin does not reject. The choice
 among the members fitted so far (:func:`_choose`) is the simplest unless a richer one is better by
 more than ``K_SE`` standard errors of the per-view differences; among members with as many
@@ -405,7 +405,8 @@ def select_model(obs, *, scale="auto", refine_options=None, families=("polynomia
         its ladder from the fitted ``config``. At each fitted member every member is scored (second
         order about its fit); the search visits the unvisited neighbour (:func:`neighbours`) of any
         fitted member that looks better than the current choice (in the wide families also a
-        simpler one not worse by the margin), the most promising first, fits it in full from its
+        simpler one not worse by the margin), simpler ones first (parsimony can only choose a
+        member that was fitted), then the most promising, fits it in full from its
         estimate and scores it at its own fit; the choice among the members fitted so far is
         :func:`_choose`'s (the simpler unless the richer is better by the margin), from their own
         scores. It stops when no such neighbour is left, or after ``MAX_STEPS`` fits."""
@@ -451,7 +452,7 @@ def select_model(obs, *, scale="auto", refine_options=None, families=("polynomia
             looks = [(c, m) for c, m in moves if _better(c, best, n_obs, with_cv, k_se=0.0)
                      or (family != "polynomial" and c.n_coeffs < best.n_coeffs
                          and not _better(best, c, n_obs, with_cv))]
-            looks.sort(key=lambda cm: _sse(cm[0], with_cv))  # the most promising first
+            looks.sort(key=lambda cm: (cm[0].n_coeffs > best.n_coeffs, _sse(cm[0], with_cv)))  # simpler first
             visited = None
             for c, m in looks:
                 try:  # fit the neighbour in full from its second-order estimate about its fitted neighbour
