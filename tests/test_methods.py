@@ -91,7 +91,10 @@ def test_centre_stays_in_image_without_prior():
     sim = simulate("soft", 2.0, rng=3, n_train=6)
     c = hmldc(sim.train, centre_sigma=None)
     u0, v0 = c.distortion.centre
-    assert 0 <= u0 <= 639 and 0 <= v0 <= 479
+    tol = 1e-4  # the barrier is linear: a centre pressed against the border sits ~1e-7 px outside
+    assert -tol <= u0 <= 639 + tol and -tol <= v0 <= 479 + tol
+    if min(u0, v0, 639 - u0, 479 - v0) < 1:
+        assert any("image border" in w for w in c.diagnostics["warnings"])
 
 
 def test_missing_corners():
