@@ -10,7 +10,7 @@ import pytest
 from lenscal.calibration import Calibration
 from lenscal.models import OpenCVModel
 from lenscal.errors import EstimationError, InputError
-from lenscal.export import (OpenCVConversion, _num, convert_to_opencv, export_json, export_opencv,
+from lenscal.export import (OpenCVConversion, _num, best_conversion, convert_to_opencv, export_json, export_opencv,
                             export_ros, write_export)
 from lenscal.remap import undistort_maps
 from lenscal.evaluation.synthetic import truth_model
@@ -264,3 +264,26 @@ def test_export_errors(soft, hard):
         export_opencv(hard[0], conversion=hard[1], max_error_px=0.1)
     with pytest.raises(InputError, match="Calibration"):
         export_opencv(truth_model("soft"))
+
+
+def _fake_conversion(n, hull_rms, hull_max, rms, unsolved=0, pixels=10000):
+    K = np.array([[500.0, 0, 320], [0, 500, 240], [0, 0, 1]])
+    m = OpenCVModel(None, centre=(320, 240), scale=(500, 500), n=n)
+    return OpenCVConversion(m, K, (640, 480), rms, 10 * rms, rms, False, pixels, unsolved,
+                            board_rms_px=hull_rms, board_max_px=hull_max, board_pixels=pixels // 2)
+
+
+def test_best_conversion_prefers_the_faithful_model_that_strays_least_outside_the_boards(soft):
+    soft = soft[0]
+    # 12 coefficients fit the boards best but explode outside them: the faithful 5 is written
+    table = {5: _fake_conversion(5, 0.05, 0.24, 4.8), 8: _fake_conversion(8, 0.05, 0.24, 4.8),
+             12: _fake_conversion(12, 0.03, 0.11, 250.0, unsolved=2000), "fisheye": "no fit"}
+    chosen, _ = best_conversion(soft, "opencv", conversions=table)
+    assert chosen is table[5]
+    # fewest unsolved pixels first, then the lowest whole-image RMS
+    table[8] = _fake_conversion(8, 0.06, 0.3, 0.5)
+    assert best_conversion(soft, "opencv", conversions=table)[0] is table[8]
+    # no faithful candidate: the best inside the hull
+    table = {5: _fake_conversion(5, 2.3, 7.6, 4.6), 8: _fake_conversion(8, 2.3, 7.6, 4.6),
+             12: _fake_conversion(12, 0.38, 1.1, 1.9), "fisheye": _fake_conversion(5, 2.4, 6.9, 4.5)}
+    assert best_conversion(soft, "opencv", conversions=table)[0] is table[12]

@@ -39,6 +39,8 @@ __all__ = ["OpenCVConversion", "convert_to_opencv", "best_conversion", "boards_r
 EXPORT_FORMATS = ("opencv", "ros", "json")
 _N_OPENCV = (4, 5, 8, 12)
 _WARN_PX = 0.1  # a conversion worse than this gets a WARNING line in the exported file
+FAITHFUL_RMS_PX = 0.1  # an export reproduces the model inside the boards' hull to this RMS ...
+FAITHFUL_MAX_PX = 0.5  # ... and this maximum (px, distorted image)
 
 
 @dataclass(frozen=True, eq=False)
@@ -244,6 +246,13 @@ def convert_to_opencv(calib: Calibration, *, coefficients=None, grid_step=8.0, m
     coefficients and sometimes a *larger* worst case or a pole. So the rational fit is kept only if
     it lowers the region's maximum error by at least 10% over the best model with k4 = k5 = k6 = 0.
     """
+    # poles, the fisheye's edge and unsolvable pixels are handled as non-finite values (left out and
+    # counted), never as numpy warnings reaching the user
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+        return _convert(calib, coefficients, grid_step, max_iter, region)
+
+
+def _convert(calib, coefficients, grid_step, max_iter, region) -> OpenCVConversion:
     K = _camera_matrix(calib)
     size = tuple(int(v) for v in calib.image_size)
     src = calib.distortion
@@ -329,31 +338,59 @@ ROS_MODELS = {5: "plumb_bob", 8: "rational_polynomial", "fisheye": "equidistant"
 
 
 def best_conversion(calib: Calibration, fmt: str = "opencv", *, conversions=None):
-    """The OpenCV model that reproduces ``calib`` best inside the boards' region, among what the
-    format ``fmt`` can carry (:data:`EXPORT_CANDIDATES`: OpenCV 5, 8 rational, 12 rational + thin
-    prism, or ``cv2.fisheye``; ROS plumb_bob, rational_polynomial or equidistant): the lowest RMS
-    over the boards' hull (the whole image when unknown), a simpler one kept while within 5 % of it.
-    ``conversions``: {coefficients: OpenCVConversion} already computed (others are computed and
-    added). Returns ``(chosen, {coefficients: OpenCVConversion or the error message})``."""
+    """The OpenCV model that carries ``calib`` best, among what the format ``fmt`` can carry
+    (:data:`EXPORT_CANDIDATES`: OpenCV 5, 8 rational, 12 rational + thin prism, or
+    ``cv2.fisheye``; ROS plumb_bob, rational_polynomial or equidistant).
+
+    Every model is fitted twice, over the boards' hull and over the whole image. The fits that
+    reproduce ``calib`` inside the hull to :data:`FAITHFUL_RMS_PX` RMS and :data:`FAITHFUL_MAX_PX`
+    max are *faithful*; of those, the one that strays least over the whole image wins (fewest
+    pixels it cannot undistort, then the lowest whole-image RMS: a fit to the boards alone can
+    explode outside them, e.g. 5 coefficients on opencv-stereo-left: 4.97 px RMS over the image
+    from the boards' fit, 0.080 px from 12 coefficients fitted over the image, both faithful in
+    the hull); without a faithful one, the lowest RMS inside the hull (the whole image when the
+    hull is unknown). A simpler model is kept while within 5 % of the chosen score.
+    ``conversions``: {coefficients: OpenCVConversion} already computed (each model's better fit;
+    others are computed and added). Returns ``(chosen, {coefficients: OpenCVConversion or the
+    error message})``."""
     if fmt not in EXPORT_CANDIDATES:
         raise InputError(f"no OpenCV conversion for the {fmt!r} format")
     table = {} if conversions is None else conversions
     for n in EXPORT_CANDIDATES[fmt]:
         if n not in table:
-            try:
-                table[n] = convert_to_opencv(calib, coefficients=n)
-            except EstimationError as e:
-                table[n] = str(e)
-
-    def score(c):
-        v = c.board_rms_px if c.board_rms_px is not None else c.rms_px
-        return v if np.isfinite(v) else np.inf
+            fits, errors = [], []
+            for region in ("auto", "image"):
+                try:
+                    fits.append(convert_to_opencv(calib, coefficients=n, region=region))
+                except EstimationError as e:
+                    errors.append(str(e))
+                if fits and fits[0].region == "image":  # no boards' hull: one fit is all there is
+                    break
+            table[n] = _preferred(fits) if fits else errors[0]
     ok = [table[n] for n in EXPORT_CANDIDATES[fmt] if isinstance(table[n], OpenCVConversion)]
     if not ok:
         raise EstimationError(f"no OpenCV model could be fitted to this calibration ({table})")
-    best = min(score(c) for c in ok)
-    chosen = next(c for c in ok if score(c) <= 1.05 * best)
-    return chosen, table
+    return _preferred(ok), table
+
+
+def _preferred(candidates):
+    """The rule of :func:`best_conversion` over ``candidates`` (simplest first)."""
+    def inside(c):
+        v = c.board_rms_px if c.board_rms_px is not None else c.rms_px
+        return v if np.isfinite(v) else np.inf
+
+    def faithful(c):
+        mx = c.board_max_px if c.board_rms_px is not None else c.max_px
+        return inside(c) <= FAITHFUL_RMS_PX and np.isfinite(mx) and mx <= FAITHFUL_MAX_PX
+
+    good = [c for c in candidates if faithful(c)]
+    if good:
+        fewest = min(c.unsolved for c in good)
+        good = [c for c in good if c.unsolved <= fewest + 0.01 * c.pixels]
+        best = min(c.rms_px if np.isfinite(c.rms_px) else np.inf for c in good)
+        return next(c for c in good if c.rms_px <= 1.05 * best)
+    best = min(inside(c) for c in candidates)
+    return next(c for c in candidates if inside(c) <= 1.05 * best)
 
 
 def _conversion_for(calib, coefficients, conversion, max_error_px, allowed=_N_OPENCV + ("fisheye",), fmt="opencv"):

@@ -126,15 +126,16 @@ def register_cli(sub) -> None:
     e = sub.add_parser("export", help="write the model for OpenCV, ROS or as JSON",
                        description="OpenCV FileStorage YAML (camera_matrix, distortion_coefficients), ROS "
                        "camera_info YAML, or lenscal.model/1 JSON. lenscal's polynomial model is not OpenCV's: "
-                       "the closest OpenCV model is fitted over the whole image and its conversion error (px, "
-                       "RMS and max) is written into the file and printed.")
+                       "OpenCV's models are fitted to it, the one that carries it best is written (faithful inside the "
+                       "boards' hull, 0.1 px RMS and 0.5 px max, and straying least outside it) and its conversion "
+                       "error (px, RMS and max, inside the hull and over the image) is written into the file and printed.")
     e.add_argument("--model", required=True, metavar="FILE", help="lenscal.model/1 file")
     e.add_argument("--format", required=True, choices=["opencv", "ros", "json"], help="output format")
     e.add_argument("--output", metavar="FILE", help="file to write (default: next to the model)")
     e.add_argument("--coefficients", type=_coefficients, metavar="{4,5,8,12,fisheye}",
                    help="the OpenCV model to fit: 4/5 (k1 k2 p1 p2 [k3]), 8 (rational), 12 (rational + thin prism; "
-                        "OpenCV only), fisheye (cv2.fisheye / ROS equidistant); default: the one that reproduces the "
-                        "model best inside the boards' region")
+                        "OpenCV only), fisheye (cv2.fisheye / ROS equidistant); default: among those faithful inside the boards' "
+                        "hull, the one that strays least over the image; without one, the closest inside the hull")
     e.add_argument("--camera-name", help="ROS camera_name (default 'camera')")
     e.add_argument("--max-error", type=float, metavar="PX",
                    help="fail (exit 1) if the conversion error exceeds this, px")
