@@ -15,9 +15,11 @@ from ._io import dumps, read_json, write_atomic
 from .board import Board
 from .errors import InputError
 
-__all__ = ["View", "Observations", "load_observations", "save_observations", "FORMAT_OBSERVATIONS"]
+__all__ = ["View", "Observations", "load_observations", "save_observations", "check_in_image", "FORMAT_OBSERVATIONS",
+           "MAX_COORDINATE"]
 
 FORMAT_OBSERVATIONS = "lenscal.observations/1"
+MAX_COORDINATE = 1e7  # px: beyond this a coordinate is not a pixel of any camera
 
 
 @dataclass(frozen=True, eq=False)
@@ -146,8 +148,31 @@ def validate(obs: Observations) -> None:
         if partial.any() or np.isinf(c).any():
             i = int(np.flatnonzero(partial | np.isinf(c).any(axis=1))[0])
             raise InputError(f"corner {i} of view {v.name!r} is not a finite (u, v) pair")
+        huge = (np.abs(np.nan_to_num(c)) > MAX_COORDINATE).any(axis=1)
+        if huge.any():
+            i = int(np.flatnonzero(huge)[0])
+            raise InputError(f"corner {i} of view {v.name!r} at ({c[i, 0]:.6g}, {c[i, 1]:.6g}) is not a pixel "
+                             f"position (|u|, |v| must be below {MAX_COORDINATE:.0e} px)")
         if v.count == 0:
             raise InputError(f"view {v.name!r} has no detected corners (all null); drop it or skip empty views")
+
+
+def check_in_image(obs: Observations, source: str = "") -> None:
+    """Every detected corner of ``obs`` must lie inside its image, give or take a margin of 0.5 % of
+    the diagonal (at least 3 px) beyond the border ``[-0.5, w - 0.5] x [-0.5, h - 0.5]``; else
+    InputError naming the view, the first such corner and the image size (prefixed by ``source``)."""
+    w, h = obs.image_size
+    m = max(3.0, 0.005 * float(np.hypot(w, h)))
+    lo = np.array([-0.5 - m, -0.5 - m])
+    hi = np.array([w - 0.5 + m, h - 0.5 + m])
+    for v in obs.views:
+        c = v.corners
+        out = np.flatnonzero(v.valid & ((c < lo) | (c > hi)).any(axis=1))
+        if out.size:
+            i = int(out[0])
+            more = f" (and {out.size - 1} more)" if out.size > 1 else ""
+            raise InputError(f"{source + ': ' if source else ''}view {v.name}: corner {i} at ({c[i, 0]:.1f}, "
+                             f"{c[i, 1]:.1f}) is outside the {w}x{h} image{more}")
 
 
 def _parse_corners(raw, name, n):
@@ -198,7 +223,12 @@ def _parse(d, *, skip_empty=False, source="observations"):
         views.append(View(name, corners))
     if not views:
         raise InputError(f"{source}: no view with detected corners")
-    return _build(size, board, views)
+    try:
+        obs = _build(size, board, views)
+    except InputError as e:
+        raise InputError(f"{source}: {e}") from None
+    check_in_image(obs, source)
+    return obs
 
 
 def load_observations(path, *, skip_empty: bool = False) -> Observations:

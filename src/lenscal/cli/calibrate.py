@@ -41,6 +41,9 @@ def _cmd_calibrate(args) -> int:
     else:
         obs = load_observations(args.observations, skip_empty=args.skip_empty_views)
     calib = calibrate(obs, method=args.method, **fit_options(args))
+    set_aside = calib.diagnostics.get("set_aside_views") or {}
+    if set_aside:  # degenerate or duplicate views (named in the warnings): what follows uses the fitted ones
+        obs = obs.subset([n for n in obs.names if n not in set_aside])
     if args.output_dir is not None:
         from .photos import run_output_dir
         if "model_selection" in calib.diagnostics:
