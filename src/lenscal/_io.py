@@ -21,6 +21,15 @@ def write_atomic(path, data: str | bytes) -> None:
     folder = path.parent if str(path.parent) else Path(".")
     if not folder.is_dir():
         raise InputError(f"output folder '{folder}' does not exist")
+    if path.is_dir():
+        raise InputError(f"'{path}' is a folder, expected a file to write")
+    try:
+        _write_replace(path, folder, data)
+    except OSError as e:  # named by the file asked for, never by the temporary file beside it
+        raise type(e)(e.errno, e.strerror or str(e), str(path)) from None
+
+
+def _write_replace(path: Path, folder: Path, data) -> None:
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=folder)
     try:
         if isinstance(data, bytes):

@@ -7,8 +7,8 @@ from pathlib import Path
 
 from ..evaluation.coverage import coverage_advice, image_coverage
 from ..errors import InputError
-from .common import (add_detect_options, add_fit_options, check_alpha, check_output_dir, detect_from_args, fit_options,
-                     selection_lines)
+from .common import (FIT_FLAGS, add_detect_options, add_fit_options, check_alpha, check_output_dir, cli_option_names,
+                     detect_from_args, fit_options, selection_lines)
 
 __all__ = ["register_cli"]
 
@@ -40,7 +40,11 @@ def _cmd_calibrate(args) -> int:
         raise InputError("--output-dir needs the images (it writes them undistorted); with --observations use --output")
     else:
         obs = load_observations(args.observations, skip_empty=args.skip_empty_views)
-    calib = calibrate(obs, method=args.method, **fit_options(args))
+    try:
+        calib = calibrate(obs, method=args.method, **fit_options(args))
+    except InputError as e:  # a method's option names as the command line's (`max_iter` -> --max-iter)
+        flags = {n for n in FIT_FLAGS if getattr(args, n, None) is not None}
+        raise type(e)(cli_option_names(str(e), flags)) from None
     set_aside = calib.diagnostics.get("set_aside_views") or {}
     if set_aside:  # degenerate or duplicate views (named in the warnings): what follows uses the fitted ones
         obs = obs.subset([n for n in obs.names if n not in set_aside])

@@ -12,7 +12,8 @@ from pathlib import Path
 from ..errors import EstimationError, InputError
 
 __all__ = ["Parser", "option_value", "fit_options", "add_fit_options", "parse_board", "add_detect_options",
-           "detect_from_args", "check_alpha", "OUTPUT_DIR_FILES", "check_output_dir", "selection_lines"]
+           "detect_from_args", "check_alpha", "OUTPUT_DIR_FILES", "check_output_dir", "selection_lines",
+           "OUTPUT_FILE_OPTIONS", "check_output_files", "cli_option_names", "FIT_FLAGS"]
 
 
 class Parser(argparse.ArgumentParser):
@@ -30,10 +31,13 @@ def option_value(text):
         return text
 
 
+FIT_FLAGS = ("model", "radial", "centre_sigma", "scale", "refine", "loss", "f_scale", "max_iter", "outliers")
+
+
 def fit_options(args) -> dict:
     """The method options given on the command line (the fit option group and ``--set``)."""
     opts = {}
-    for name in ("model", "radial", "centre_sigma", "scale", "refine", "loss", "f_scale", "max_iter", "outliers"):
+    for name in FIT_FLAGS:
         v = getattr(args, name, None)
         if v is not None:
             opts[name] = v
@@ -149,6 +153,39 @@ def check_output_dir(out: Path) -> None:
             p = out / name
             if p.exists() and p.is_dir() != (name == "undistorted"):
                 raise InputError(f"'{p}' exists and is {'not ' if name == 'undistorted' else ''}a folder")
+
+
+# the options naming a file a command writes, by command: checked before any work
+OUTPUT_FILE_OPTIONS = {"calibrate": ("output", "save_observations"), "detect": ("output",), "export": ("output",),
+                       "undistort": ("save_maps",), "undistort-points": ("output",), "evaluate": ("output",),
+                       "report": ("output",)}
+
+
+def check_output_files(args) -> None:
+    """Every output file option of the command must name a file that can be written: not a folder,
+    in a folder that exists. The message names the option and the path as given."""
+    for dest in OUTPUT_FILE_OPTIONS.get(getattr(args, "command", None), ()):
+        value = getattr(args, dest, None)
+        if value is None:
+            continue
+        opt = "--" + dest.replace("_", "-")
+        p = Path(value)
+        if p.is_dir():
+            raise InputError(f"{opt} {value}: is a folder, expected a file to write")
+        parent = p.parent if str(p.parent) else Path(".")
+        if not parent.is_dir():
+            raise InputError(f"{opt} {value}: the folder '{parent}' does not exist")
+
+
+def cli_option_names(message: str, flags) -> str:
+    """A method's error message with its option names (`max_iter`) as the command line's
+    (--max-iter) for the options given as flags (``flags``: their option names)."""
+    import re
+
+    def sub(m):
+        name = m.group(2)
+        return f"--{name.replace('_', '-')}" if name in flags else m.group(0)
+    return re.sub(r"(model option |option )?`([a-z_]+)`", sub, message)
 
 
 def selection_lines(selection: dict, limit: int = 6) -> list[str]:

@@ -11,7 +11,7 @@ import traceback
 
 from ..errors import EstimationError, InputError, LenscalError
 from . import calibrate, evaluate, experiment, images, points, report
-from .common import Parser
+from .common import Parser, check_output_files
 
 __all__ = ["main", "entry_point", "build_parser"]
 
@@ -44,6 +44,7 @@ def main(argv=None) -> int:
             return int(e.code or 0)
         if not getattr(args, "run", None):
             raise InputError("give a command (see `lenscal --help`)")
+        check_output_files(args)
         return int(args.run(args) or 0)
     except InputError as e:
         _fail(e, debug)

@@ -85,7 +85,10 @@ def run_output_dir(args, obs, failures, calib) -> int:
     names = view_names(files)
     n_img = len(files)
     has_K = getattr(calib, "camera_matrix", None) is not None
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".tmp", dir=out.absolute().parent))
+    try:
+        tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.", suffix=".tmp", dir=out.absolute().parent))
+    except OSError as e:  # named by the folder asked for, not the temporary one beside it
+        raise InputError(f"--output-dir {args.output_dir}: cannot write beside it: {e.strerror or e}") from None
     try:
         umask = os.umask(0o022)
         os.umask(umask)
