@@ -169,8 +169,11 @@ def test_real_gopro_empty_views(shared_data):
     ("hello", "is not valid JSON"),
     (json.dumps(good_dict())[:-7], "is not valid JSON"),  # truncated
     (json.dumps(good_dict())[:40], "is not valid JSON"),
-    (json.dumps(good_dict()).replace("[1.5, 2.0]", "[NaN, 2.0]"), "non-standard JSON number NaN"),
-    (json.dumps(good_dict()).replace("[1.5, 2.0]", "[Infinity, 2.0]"), "non-standard JSON number Infinity"),
+    # NaN/Infinity are not JSON: refused naming the corner
+    (json.dumps(good_dict()).replace("[1.5, 2.0]", "[NaN, 2.0]"),
+     r"corner 0 of view 'img01' is not finite: \[nan, 2.0\]"),
+    (json.dumps(good_dict()).replace("[1.5, 2.0]", "[Infinity, 2.0]"),
+     r"corner 0 of view 'img01' is not finite: \[inf, 2.0\]"),
     ("[1, 2, 3]", "expected a JSON object"),
     ('"lenscal.observations/1"', "expected a JSON object"),
 ])

@@ -2,6 +2,7 @@
 alike, named in a warning), too few distinct views is bad input (exit 2), corners outside the
 image or non-physical are refused naming the view and the corner, on the API and the file path."""
 import json
+import re
 
 import numpy as np
 import pytest
@@ -155,3 +156,46 @@ def test_non_physical_coordinates(sim, tmp_path, capsys):
     assert main(["calibrate", "--observations", str(f), "--output", str(tmp_path / "m.json")]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "huge.json" in err[0] and "corner 3 of view" in err[0], err
+
+
+def _scaled(d, k):
+    for v in d["views"]:
+        v["corners"] = [None if p is None else [p[0] * k, p[1] * k] for p in v["corners"]]
+    return d
+
+
+def _corner(d, view, i, uv):
+    d["views"][view]["corners"][i] = uv
+    return d
+
+
+# the whole file's text after each corruption, and what the one error line must say
+CORRUPT = {
+    "x1e12": (lambda d: json.dumps(_scaled(d, 1e12)), r"corner 0 of view 'view00' at \(.*\) is not a pixel position"),
+    "64x48": (lambda d: json.dumps(dict(d, image_size=[64, 48])),
+              r"view view00: corner 0 at \(.*\) is outside the 64x48 image \(and \d+ more\)"),
+    "NaN": (lambda d: json.dumps(_corner(d, 2, 7, [float("nan"), 3.0])),
+            r"corner 7 of view 'view02' is not finite: \[nan, 3.0\]"),
+    "NaN-pair": (lambda d: json.dumps(_corner(d, 2, 7, [float("nan"), float("nan")])),
+                 r"corner 7 of view 'view02' is not finite"),
+    "-Infinity": (lambda d: json.dumps(_corner(d, 1, 0, [4.0, float("-inf")])),
+                  r"corner 0 of view 'view01' is not finite: \[4.0, -inf\]"),
+    "1e999": (lambda d: json.dumps(_corner(d, 1, 2, [4.0, 123.25])).replace("123.25", "1e999"),
+              r"corner 2 of view 'view01' is not finite"),
+    "spacing-NaN": (lambda d: json.dumps(dict(d, board=dict(d["board"], spacing=float("nan")))),
+                    r"board `spacing` must be a positive number, got nan"),
+}
+
+
+@pytest.mark.parametrize("case", list(CORRUPT))
+def test_cli_non_physical_input_one_line_exit_2_nothing_written(sim, tmp_path, capsys, case):
+    make, msg = CORRUPT[case]
+    f = tmp_path / "obs.json"
+    f.write_text(make(sim.to_dict()))
+    capsys.readouterr()
+    assert main(["calibrate", "--observations", str(f), "--output", str(tmp_path / "m.json")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1, err
+    assert err[0].startswith(f"lenscal: error: observations file '{f}': "), err
+    assert re.search(msg, err[0]), err
+    assert [p.name for p in tmp_path.iterdir()] == ["obs.json"]  # nothing written

@@ -62,8 +62,10 @@ def _reject_constant(name):
     raise ValueError(f"non-standard JSON number {name}")
 
 
-def read_json(path, what: str):
-    """Parse the JSON file ``path``; ``what`` names it in errors ("observations file")."""
+def read_json(path, what: str, *, nonfinite: bool = False):
+    """Parse the JSON file ``path``; ``what`` names it in errors ("observations file").
+    ``nonfinite``: NaN/Infinity (not JSON) are read as floats for the caller to refuse by place,
+    else they make the file invalid."""
     path = Path(path)
     try:
         text = path.read_text(encoding="utf-8")
@@ -76,7 +78,7 @@ def read_json(path, what: str):
     if not text.strip():
         raise InputError(f"{what} '{path}' is empty")
     try:
-        return json.loads(text, parse_constant=_reject_constant)
+        return json.loads(text, parse_constant=float if nonfinite else _reject_constant)
     except (json.JSONDecodeError, ValueError) as e:
         raise InputError(f"{what} '{path}' is not valid JSON ({e})") from None
 

@@ -206,8 +206,11 @@ def _parse(d, *, skip_empty=False, source="observations"):
     for key in ("image_size", "board", "views"):
         if key not in d:
             raise InputError(f"{source}: missing `{key}`")
-    size = check_image_size(d["image_size"])
-    board = Board.from_dict(d["board"])
+    try:
+        size = check_image_size(d["image_size"])
+        board = Board.from_dict(d["board"])
+    except InputError as e:
+        raise InputError(f"{source}: {e}") from None
     if not isinstance(d["views"], list):
         raise InputError(f"{source}: `views` must be a list")
     views = []
@@ -217,7 +220,10 @@ def _parse(d, *, skip_empty=False, source="observations"):
         name = v.get("name", f"view{k:02d}")
         if not isinstance(name, str) or not name:
             raise InputError(f"{source}: view {k} has no valid `name`")
-        corners = _parse_corners(v["corners"], name, board.size)
+        try:
+            corners = _parse_corners(v["corners"], name, board.size)
+        except InputError as e:
+            raise InputError(f"{source}: {e}") from None
         if skip_empty and not np.isfinite(corners).any():
             continue
         views.append(View(name, corners))
@@ -250,7 +256,8 @@ def load_observations(path, *, skip_empty: bool = False) -> Observations:
     InputError
         Missing, unreadable or malformed file; the message names the file, the view and the corner.
     """
-    return _parse(read_json(path, "observations file"), skip_empty=skip_empty, source=f"observations file '{path}'")
+    return _parse(read_json(path, "observations file", nonfinite=True), skip_empty=skip_empty,
+                  source=f"observations file '{path}'")
 
 
 def save_observations(obs: Observations, path) -> None:
