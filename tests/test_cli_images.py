@@ -12,6 +12,7 @@ import pytest
 from lenscal.board import Board
 from lenscal.calibration import load_model
 from lenscal.cli import main
+from lenscal.errors import InputError
 from lenscal.observations import load_observations
 
 BOARD = Board(rows=7, cols=9, spacing=20.0, unit="mm")
@@ -60,7 +61,8 @@ def test_one_command_writes_everything(run, photos):
     out, err, rc = run
     assert rc == 0, err
     names = sorted(p.name for p in out.iterdir())
-    assert names == sorted(["observations.json", "model.json", "undistorted", "report.html", "opencv.yaml", "ros.yaml"])
+    assert names == sorted(["observations.json", "model.json", "undistorted", "report.html", "opencv.yaml", "ros.yaml",
+                            ".lenscal-manifest.json"])
     obs = load_observations(out / "observations.json")
     assert len(obs) == N_VIEWS and obs.board.cols == 9 and obs.board.rows == 7
     calib = load_model(out / "model.json")
@@ -89,21 +91,74 @@ def test_summary_names_failures_and_gives_held_out_error(run):
     assert "notes.txt" not in err  # a folder's non-images are not photos
 
 
-def test_rerun_replaces_results_keeps_other_files(photos, tmp_path, capsys):
+def test_rerun_removes_only_what_lenscal_wrote(photos, tmp_path, capsys):
+    """Issue "Trust" 4: a re-run removes only the files the earlier run listed in its manifest."""
+    import shutil
+    from lenscal.cli.photos import MANIFEST, read_manifest
     out = tmp_path / "OUT"
+    # the user's own files, there before lenscal and put in afterwards, at the top and in sub-folders
     (out / "undistorted").mkdir(parents=True)
-    (out / "undistorted" / "stale.png").write_bytes(b"old")
-    (out / "model.json").write_text("{}")
-    (out / "report.html").write_text("of another model")
-    (out / "mine.txt").write_text("keep me")
+    (out / "undistorted" / "before.png").write_bytes(b"mine")
+    (out / "report.html").write_text("not lenscal's")  # a lenscal name, but no manifest lists it
     assert main(_args(photos, out, "--kfold", "0", "--no-report")) == 0
-    err = capsys.readouterr().err
-    assert "held-out error: skipped" in err and "report: not written (--no-report)" in err
-    assert (out / "mine.txt").read_text() == "keep me"
-    assert not (out / "report.html").exists()  # not made this time: the old one would mislead
-    assert not (out / "undistorted" / "stale.png").exists()
+    first = read_manifest(out)
+    assert "model.json" in first and "undistorted/img6.png" in first and "undistorted/wall.png" in first
+    assert "undistorted/before.png" not in first and "report.html" not in first
+    (out / "mine.txt").write_text("keep me")
+    (out / "undistorted" / "mine.png").write_bytes(b"mine")
+    (out / "undistorted" / "sub").mkdir()
+    (out / "undistorted" / "sub" / "deep.txt").write_text("mine")
+    (out / "undistorted" / "img5.png").write_bytes(b"edited by the user")  # lenscal's, changed since
+    # the second run: fewer photos (img5, img6 and wall.png no longer given)
+    fewer = tmp_path / "fewer"
+    fewer.mkdir()
+    for k in range(1, 5):
+        shutil.copy(photos / f"img{k}.png", fewer)
+    capsys.readouterr()
+    assert main(_args(fewer, out, "--kfold", "0", "--no-report")) == 0
+    und = sorted(p.relative_to(out / "undistorted").as_posix() for p in (out / "undistorted").rglob("*"))
+    assert und == ["before.png", "img1.png", "img2.png", "img3.png", "img4.png", "img5.png", "mine.png", "sub",
+                   "sub/deep.txt"]
+    assert (out / "undistorted" / "img5.png").read_bytes() == b"edited by the user"
+    assert (out / "mine.txt").read_text() == "keep me" and (out / "report.html").read_text() == "not lenscal's"
+    second = read_manifest(out)
+    assert sorted(second) == sorted(["observations.json", "model.json", "opencv.yaml", "ros.yaml"]
+                                    + [f"undistorted/img{k}.png" for k in range(1, 5)])
     assert load_model(out / "model.json").camera_matrix is not None
+    assert sorted(p.name for p in out.iterdir() if p.name.startswith(".")) == [MANIFEST]
     assert not _leftovers(tmp_path) and not _leftovers(out)
+
+
+def test_commit_dir_manifest(tmp_path):
+    """The move itself: results replaced, stale results of an earlier run (listed, unchanged)
+    removed, a folder where a file goes refused before anything moves."""
+    from lenscal.cli.photos import commit_dir, read_manifest
+
+    def made(files):
+        tmp = tmp_path / ".OUT.x.tmp"
+        for rel, text in files.items():
+            (tmp / rel).parent.mkdir(parents=True, exist_ok=True)
+            (tmp / rel).write_text(text)
+        return tmp
+    out = tmp_path / "OUT"
+    commit_dir(made({"model.json": "1", "report.html": "r1", "undistorted/a.png": "a1"}), out)
+    assert sorted(read_manifest(out)) == ["model.json", "report.html", "undistorted/a.png"]
+    (out / "notes.txt").write_text("mine")
+    commit_dir(made({"model.json": "2", "undistorted/b.png": "b2"}), out)
+    assert sorted(p.relative_to(out).as_posix() for p in out.rglob("*") if not p.name.startswith(".")) == [
+        "model.json", "notes.txt", "undistorted", "undistorted/b.png"]
+    assert (out / "model.json").read_text() == "2" and sorted(read_manifest(out)) == ["model.json",
+                                                                                      "undistorted/b.png"]
+    (out / "undistorted" / "c.png").mkdir()
+    tmp = made({"model.json": "3", "undistorted/c.png": "c3"})
+    with pytest.raises(InputError, match=r"c.png' exists and is a folder"):
+        commit_dir(tmp, out)
+    assert (out / "model.json").read_text() == "2"  # nothing moved
+    # a manifest naming paths outside OUT is not followed
+    (tmp_path / "precious.txt").write_text("mine")
+    (out / ".lenscal-manifest.json").write_text(json.dumps(
+        {"format": "lenscal.manifest/1", "files": {"../precious.txt": "x", "/etc/passwd": "x"}}))
+    assert read_manifest(out) == {}
 
 
 def test_failure_leaves_no_partial_output(photos, tmp_path, capsys, monkeypatch):

@@ -3,6 +3,7 @@ user needs next, written all or nothing: observations, model, undistorted photos
 exports, and a summary with the held-out error."""
 from __future__ import annotations
 
+import json
 import os
 import sys
 import warnings
@@ -13,15 +14,75 @@ from ..evaluation.coverage import coverage_advice, image_coverage
 from .common import OUTPUT_DIR_FILES, check_output_dir, fit_options
 from .images import undistort_files
 
-__all__ = ["run_output_dir"]
+__all__ = ["run_output_dir", "commit_dir", "read_manifest", "MANIFEST"]
 
 
-def _commit_dir(tmp: Path, out: Path) -> None:
-    """Move the finished results from ``tmp`` into ``out``: a rename when ``out`` does not exist,
-    else entry by entry (each a rename; an old ``undistorted/`` is swapped out whole; results of an
-    earlier run that this one did not make, e.g. report.html with --no-report, are removed, as they
-    would describe another model; other files in ``out`` are left alone)."""
-    import shutil
+MANIFEST = ".lenscal-manifest.json"  # in OUT: the files lenscal wrote there, with their SHA-256
+MANIFEST_FORMAT = "lenscal.manifest/1"
+
+
+def _sha256(path: Path) -> str:
+    import hashlib
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def _tree(root: Path) -> tuple[list[str], list[str]]:
+    """The folders and the files under ``root`` (relative POSIX paths, sorted; hidden top-level
+    entries, the manifest and temporaries, left out)."""
+    dirs, files = [], []
+    for p in sorted(root.rglob("*")):
+        rel = p.relative_to(root)
+        if rel.parts[0].startswith("."):
+            continue
+        (dirs if p.is_dir() else files).append(rel.as_posix())
+    return dirs, files
+
+
+def _write_manifest(folder: Path, files: dict) -> None:
+    from .._io import dumps, write_atomic
+    write_atomic(folder / MANIFEST, dumps({
+        "format": MANIFEST_FORMAT,
+        "about": "the files `lenscal calibrate --output-dir` wrote in this folder; a re-run removes only "
+                 "these (unchanged), never another file",
+        "files": dict(sorted(files.items()))}))
+
+
+def read_manifest(out: Path) -> dict:
+    """``{relative path: sha256}`` of the files an earlier run wrote in ``out`` (its manifest), only
+    paths inside ``out``; {} when there is none or it is unreadable (then nothing is removed)."""
+    from pathlib import PurePosixPath
+    try:
+        d = json.loads((out / MANIFEST).read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return {}
+    files = d.get("files") if isinstance(d, dict) and d.get("format") == MANIFEST_FORMAT else None
+    if not isinstance(files, dict):
+        return {}
+    ok = {}
+    for rel, digest in files.items():
+        pp = PurePosixPath(rel)
+        if rel and isinstance(digest, str) and not pp.is_absolute() and ".." not in pp.parts \
+                and not pp.parts[0].startswith("."):
+            ok[rel] = digest
+    return ok
+
+
+def commit_dir(tmp: Path, out: Path) -> None:
+    """Move the finished results from ``tmp`` into ``out``, keeping every file lenscal did not write.
+
+    ``out`` missing: one rename (the manifest inside). Else file by file (each a rename), then the
+    files an earlier run wrote (listed in ``out``'s manifest, content unchanged) that this run did
+    not make are removed (e.g. report.html with --no-report, the undistorted image of a photo no
+    longer given): they would describe another model. Every other file in ``out``, inside
+    sub-folders too, is left alone. The manifest lists the union while files move, so an
+    interrupted commit still knows what is lenscal's."""
+    dirs, files = _tree(tmp)
+    digests = {rel: _sha256(tmp / rel) for rel in files}
+    _write_manifest(tmp, digests)
     if not out.exists():
         try:
             tmp.rename(out)
@@ -29,22 +90,25 @@ def _commit_dir(tmp: Path, out: Path) -> None:
         except OSError:
             if not out.is_dir():  # not a race with another run creating it
                 raise
-    made = sorted(e for e in tmp.iterdir() if not e.name.startswith("."))
-    for entry in made:
-        dest = out / entry.name
-        if entry.is_dir() and dest.is_dir():
-            old = tmp / f".old-{entry.name}"
-            dest.rename(old)
-            entry.rename(dest)
-            shutil.rmtree(old, ignore_errors=True)
-        else:
-            os.replace(entry, dest)
-    for name in set(OUTPUT_DIR_FILES) - {e.name for e in made}:
-        stale = out / name
-        if stale.is_dir():
-            shutil.rmtree(stale, ignore_errors=True)
-        elif stale.exists():
-            stale.unlink()
+    for rel in dirs + files:  # refuse before moving anything
+        dest = out / rel
+        if dest.exists() and dest.is_dir() != (rel in dirs):
+            raise InputError(f"'{dest}' exists and is {'not ' if rel in dirs else ''}a folder; "
+                             f"lenscal writes a {'folder' if rel in dirs else 'file'} there")
+    old = read_manifest(out)
+    _write_manifest(out, {**old, **digests})
+    for rel in dirs:
+        (out / rel).mkdir(exist_ok=True)
+    for rel in files:
+        os.replace(tmp / rel, out / rel)
+    for rel in sorted(set(old) - set(digests)):
+        stale = out / rel
+        try:
+            if stale.is_file() and not stale.is_symlink() and _sha256(stale) == old[rel]:
+                stale.unlink()
+        except OSError:
+            pass
+    _write_manifest(out, digests)
 
 
 def _held_out(obs, method, options, kfold):
@@ -69,8 +133,8 @@ def _held_out(obs, method, options, kfold):
 def run_output_dir(args, obs, failures, calib) -> int:
     """``lenscal calibrate IMAGES --output-dir OUT``: after detection and calibration, write
     OUT/observations.json, model.json, undistorted/*, report.html, opencv.yaml, ros.yaml — all
-    into a temporary folder beside OUT first, moved into OUT only when everything succeeded —
-    and print a summary (views used/failed, RMS, held-out error by k-fold cross-validation)."""
+    into a temporary folder beside OUT first, moved into OUT only when everything succeeded (a
+    re-run removes only what OUT's manifest says lenscal wrote, :func:`commit_dir`) — and print a summary (views used/failed, RMS, held-out error by k-fold cross-validation)."""
     import shutil
     import tempfile
     from ..calibration import save_model
@@ -130,7 +194,7 @@ def run_output_dir(args, obs, failures, calib) -> int:
                 report_note = str(e)
         te = test_error(calib, obs) if has_K else None
         written = [n for n in OUTPUT_DIR_FILES if (tmp / n).exists()]
-        _commit_dir(tmp, out)
+        commit_dir(tmp, out)
     finally:
         if tmp.exists():
             shutil.rmtree(tmp, ignore_errors=True)
