@@ -60,7 +60,8 @@ def _bad_cases(simdir):
     variant("few views", lambda x: x.update(views=x["views"][:2]), "at least 3 views")
     variant("few points", lambda x: x["views"][0].update(corners=[None] * 1115 + x["views"][0]["corners"][-5:]),
             "fewer than 6 corners")
-    cases["infinite"] = (text.replace(str(d["views"][0]["corners"][0][0]), "Infinity", 1), "Infinity")
+    cases["infinite"] = (text.replace(str(d["views"][0]["corners"][0][0]), "Infinity", 1),
+                         "corner 0 of view 'view00' is not finite: [inf, ")
     return cases
 
 
