@@ -113,7 +113,7 @@ def test_wrong_board_size_is_not_found():
         assert not r.found and r.method == "none" and np.isnan(r.corners).all()
         assert r.corners.shape == (cols * rows, 2)
     r = detect_corners(img, 8, 6, detectors=("grid",))
-    assert "more inner corners than the 8x6" in r.message
+    assert "has 9x6 inner corners (cols x rows), more than the 8x6 asked for" in r.message and r.board_seen == (9, 6)
     # the transposed pattern size is the same board
     assert detect_corners(img, 6, 9, detectors=("grid",)).found
 

@@ -121,6 +121,13 @@ def detect_from_args(args, *, with_failures=False):
         for name, why in getattr(e, "failures", {}).items():
             print(f"{name}: {why}", file=sys.stderr)
         raise InputError(str(e)) from None
+    except InputError as e:
+        seen = getattr(e, "board_seen", None)
+        if seen is None:
+            raise
+        raise InputError(f"the board seen has {seen[0]}x{seen[1]} inner corners, --board says {cols}x{rows} "
+                         f"(in {len(e.images)} of {e.n_images} images, e.g. {e.example}): "
+                         f"give --board {seen[0]}x{seen[1]}") from None
     for name, why in failures.items():
         print(f"{name}: {why}", file=sys.stderr)
     print(f"board found in {len(obs)} of {len(obs) + len(failures)} images", file=sys.stderr)

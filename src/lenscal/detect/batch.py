@@ -84,6 +84,23 @@ def _run_pool(args, results, workers, tick):
                       "detecting the remaining images in this process", RuntimeWarning, stacklevel=3)
 
 
+def _check_board_size(results, names, cols, rows) -> None:
+    """A chessboard with more corners than asked for in any image: the size asked is wrong (a part
+    of the board would be taken, a different part in different views) -> InputError saying the
+    size seen (the most frequent, ``err.board_seen``) and where."""
+    from collections import Counter
+    seen = {n: r[1].board_seen for n, r in zip(names, results) if r[1] is not None and r[1].board_seen}
+    if not seen:
+        return
+    count = Counter(seen.values())
+    size = max(count, key=lambda s: (count[s], s[0] * s[1]))
+    example = next(n for n, s in seen.items() if s == size)
+    err = InputError(f"the board seen has {size[0]}x{size[1]} inner corners (cols x rows), not the {cols}x{rows} "
+                     f"asked for (in {len(seen)} of {len(results)} images, e.g. {example})")
+    err.board_seen, err.example, err.images, err.n_images = size, example, sorted(seen), len(results)
+    raise err
+
+
 def detect_images(paths, cols: int, rows: int, *, spacing: float = 1.0, unit: str = "square",
                   workers: int = 2, progress: bool = True, overlay_dir=None, refine: bool = True,
                   detectors=DETECTORS):
@@ -97,8 +114,10 @@ def detect_images(paths, cols: int, rows: int, *, spacing: float = 1.0, unit: st
     Views are named by file name (by path when names repeat) and kept in input order; only boards
     found completely become views. ``failures`` maps each other image's name to the reason
     (unreadable, board not found, ...); the run never stops for one image.
-    Raises InputError for bad arguments or when the readable images differ in size, and
-    EstimationError when the board was found in none of them.
+    Raises InputError for bad arguments, when the readable images differ in size or when any
+    image shows a chessboard with more corners than ``cols x rows`` (a wrong board size: a part of
+    the board would be taken, maybe a different part in each view), and EstimationError when the
+    board was found in none of them.
     """
     cols, rows = _check_pattern(cols, rows)
     board = Board(rows=rows, cols=cols, spacing=spacing, unit=unit)
@@ -145,6 +164,7 @@ def detect_images(paths, cols: int, rows: int, *, spacing: float = 1.0, unit: st
         if err:  # the view is fine, only its overlay image could not be written
             failures[name] = err
         views.append(View(name, res.corners))
+    _check_board_size(results, names, cols, rows)
     if len(sizes) > 1:
         desc = "; ".join(f"{w}x{h} ({len(v)} image{'s' if len(v) > 1 else ''}, e.g. {v[0]})"
                          for (w, h), v in sorted(sizes.items(), key=lambda kv: -len(kv[1])))

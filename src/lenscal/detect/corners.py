@@ -11,7 +11,7 @@ import numpy as np
 
 from ..errors import InputError
 from ..images import to_gray
-from .grid import _fill_step, _grid_detect
+from .grid import LargerBoard, _board_seen, _fill_step, _grid_detect
 from .lattice import _canonical
 from .saddles import _as_float_gray, _as_u8
 from .subpixel import _check_pattern, _drop_outliers, _global_outliers, _Refiner, _reject_runaways, _xness
@@ -35,7 +35,9 @@ class DetectionResult:
     ``found`` is True when every corner was found, or (``partial``) the board was identified with
     a few corners missing (``complete`` tells them apart); ``method`` names the detector that found the
     board (``"grid"``, ``"sb"``, ``"classic"``; ``"+refine"`` when our sub-pixel refinement ran)
-    or ``"none"``; ``message`` says what happened (why not found, corners left unrefined, ...)."""
+    or ``"none"``; ``message`` says what happened (why not found, corners left unrefined, ...);
+    ``board_seen`` (cols, rows) when the chessboard in the image has more corners than asked for
+    (then ``found`` is False: a part of a larger board would put other corners at the same index)."""
 
     corners: np.ndarray
     found: bool
@@ -45,6 +47,7 @@ class DetectionResult:
     rows: int
     image_size: tuple[int, int]
     elapsed_s: float = 0.0
+    board_seen: tuple[int, int] | None = None  # (cols, rows) of a larger board seen: the size asked is wrong
 
     @property
     def count(self) -> int:
@@ -141,6 +144,8 @@ def _detect_corners(image, cols, rows, *, refine, detectors, partial=True):
     for d in detectors:
         if d == "grid":
             G, why = _grid_detect(g, cols, rows, refiner)
+            if isinstance(why, LargerBoard):  # OpenCV's detectors could only find a part of it
+                return _larger(why.seen, "", cols, rows, (w, h), t0)
             if G is None or np.isnan(G).any():
                 reasons.append(f"grid: {why}")
                 if partial and G is not None and refine:
@@ -167,6 +172,10 @@ def _detect_corners(image, cols, rows, *, refine, detectors, partial=True):
                                                 (q[:, 0] > w - 0.5) | (q[:, 1] > h - 0.5))
         q[out] = np.nan
         count = int(np.all(np.isfinite(q), axis=1).sum())
+        if count == n and d != "grid" and refine:  # the grid detector checks this itself
+            seen = _board_seen(q.reshape(rows, cols, 2), refiner)
+            if seen != (cols, rows):
+                return _larger(seen, f"{d} found {cols}x{rows} of them", cols, rows, (w, h), t0)
         if count == n:
             return DetectionResult(q, True, method, "; ".join(reasons), cols, rows, (w, h),
                                    time.perf_counter() - t0)
@@ -182,6 +191,14 @@ def _detect_corners(image, cols, rows, *, refine, detectors, partial=True):
     return DetectionResult(np.full((n, 2), np.nan), False, "none",
                            "board not found (" + "; ".join(reasons) + ")", cols, rows, (w, h),
                            time.perf_counter() - t0)
+
+
+def _larger(seen, how, cols, rows, size, t0):
+    """Not found: the chessboard in the image has ``seen`` (cols, rows) corners, more than asked."""
+    return DetectionResult(np.full((rows * cols, 2), np.nan), False, "none",
+                           f"the chessboard in the image has {seen[0]}x{seen[1]} inner corners (cols x rows), more "
+                           f"than the {cols}x{rows} asked for" + (f" ({how})" if how else ""), cols, rows, size,
+                           time.perf_counter() - t0, board_seen=tuple(seen))
 
 
 def _partial_board(G, refiner, size):

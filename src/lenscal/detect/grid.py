@@ -11,8 +11,23 @@ from .saddles import _saddle_candidates, _unit_hessians
 from .subpixel import _drop_outliers, _local_steps, _loo_residual, _reject_runaways, _xness
 
 
+class LargerBoard(str):
+    """The reason "the chessboard in the image has more inner corners than asked for", with the
+    board seen: ``seen`` (cols, rows) in the order asked for, ``area`` (px^2) of its corners' hull."""
+
+    def __new__(cls, seen, asked, area):
+        if (seen[0] >= seen[1]) != (asked[0] >= asked[1]):  # the long side where the user put it
+            seen = seen[::-1]
+        self = super().__new__(cls, f"the chessboard in the image has {seen[0]}x{seen[1]} inner corners (cols x rows), "
+                                    f"more than the {asked[0]}x{asked[1]} asked for")
+        self.seen, self.area = tuple(int(v) for v in seen), float(area)
+        return self
+
+
 def _grid_detect(g, cols, rows, refiner):
-    """Our detector: returns (G (rows, cols, 2) with NaN for missing, message) or (None, reason)."""
+    """Our detector: returns (G (rows, cols, 2) with NaN for missing, message) or (None, reason);
+    the reason is a :class:`LargerBoard` when the board in the image has more corners than asked
+    for (the largest board seen, unless a complete board of the size asked for is larger)."""
     n = rows * cols
     size = 2 * max(rows, cols) + 7
     reason = "no chessboard corners (saddle points) found"
@@ -22,6 +37,7 @@ def _grid_detect(g, cols, rows, refiner):
     h, w = g.shape
     passes = [(1, 1.0)] + [(f, 1.0) for f in (0.5, 0.25) if min(h, w) * f >= 120] + [(2, 1.4)]
     complete = None
+    larger = None  # the largest board with more corners than asked for (LargerBoard)
     resume = []  # grids whose filling was cut short (see _fit_window's quick)
     box = None  # (x0, y0, x1, y1) around a grid grown at the image scale
     step90 = None  # 90th percentile of the square size (px) of a large grid grown at the image scale
@@ -92,8 +108,11 @@ def _grid_detect(g, cols, rows, refiner):
             resume.append(pos)
         if G is None:
             reason = extra or f"the grid found has {best[0]} nodes, too few for a {cols}x{rows} board"
-            if extra and complete is None:  # a bigger board: no other scale will change that
-                return None, reason
+            if isinstance(extra, LargerBoard):
+                if complete is None:  # a bigger board: no other scale will change that
+                    return None, extra
+                if larger is None or extra.area > larger.area:
+                    larger = extra
             continue
         nmiss = extra
         if nmiss == 0:
@@ -109,6 +128,8 @@ def _grid_detect(g, cols, rows, refiner):
             best_G = (G, nmiss)
         reason = f"{nmiss} of {n} corners not found"
     if complete is not None:
+        if larger is not None and larger.area > complete[1]:  # the complete one is a picture of a board
+            return None, larger
         return complete[0], ""
     for pos in resume:  # the fillings cut short for the finer pass, which did not complete the board
         G, extra = _fit_window(pos, refiner, rows, cols)
@@ -233,9 +254,59 @@ def _fit_window(pos, refiner, rows, cols, rounds=12, x_thr=0.35, quick=None):
     sides = (Xp[r0, c0 + 1:c0 + w + 1], Xp[r0 + h + 1, c0 + 1:c0 + w + 1],
              Xp[r0 + 1:r0 + h + 1, c0], Xp[r0 + 1:r0 + h + 1, c0 + w + 1])
     if max(float(sd.mean()) for sd in sides) >= 0.5:
-        return None, ("the chessboard in the image has more inner corners than the "
-                      f"{cols}x{rows} asked for (cols x rows)")
+        r0, c0, h, w = _extent(Xm, r0, c0, h, w)
+        ext = np.where(Xm[r0:r0 + h, c0:c0 + w, None], pos[r0:r0 + h, c0:c0 + w], np.nan)
+        w, h = _board_seen(ext, refiner)  # the lines the raw candidates missed
+        q = ext[np.isfinite(ext[..., 0])].astype(np.float32)
+        area = cv2.contourArea(cv2.convexHull(q)) if len(q) >= 3 else 0.0
+        return None, LargerBoard((h, w) if tr else (w, h), (cols, rows), area)
     sub = np.where(Xm[r0:r0 + h, c0:c0 + w, None], pos[r0:r0 + h, c0:c0 + w], np.nan)
     if tr:
         sub = sub.transpose(1, 0, 2)
     return sub, int(n - nx)
+
+
+def _board_seen(G, refiner, frac=2 / 3, max_lines=40):
+    """(cols, rows) of the chessboard around a board found, G (rows, cols, 2) (NaN: not placed): a
+    line of corners just outside a side (predicted, refined, a fraction ``frac`` passing the X test
+    and agreeing with their neighbours; half can pass beside a dark frame) extends it, side after
+    side until none does."""
+    nan = np.nan
+    pads = (((1, 0), (0, 0), (0, 0)), ((0, 1), (0, 0), (0, 0)), ((0, 0), (1, 0), (0, 0)), ((0, 0), (0, 1), (0, 0)))
+    for _ in range(max_lines):
+        grown = False
+        for k, pad in enumerate(pads):
+            P = np.pad(G, pad, constant_values=nan)
+            new = np.zeros(P.shape[:2], bool)
+            if k == 0:
+                new[0] = True
+            elif k == 1:
+                new[-1] = True
+            elif k == 2:
+                new[:, 0] = True
+            else:
+                new[:, -1] = True
+            _fill_step(P, refiner, new, 0.35)
+            if np.isfinite(P[new][:, 0]).mean() >= frac:
+                G, grown = P, True
+        if not grown:
+            break
+    return G.shape[1], G.shape[0]
+
+
+def _extent(Xm, r0, c0, h, w):
+    """The window (r0, c0, h, w) grown by every adjacent line at least half X nodes, side after
+    side until none is: the board seen around it."""
+    n0, n1 = Xm.shape
+    grown = True
+    while grown:
+        grown = False
+        if r0 > 0 and Xm[r0 - 1, c0:c0 + w].mean() >= 0.5:
+            r0, h, grown = r0 - 1, h + 1, True
+        if r0 + h < n0 and Xm[r0 + h, c0:c0 + w].mean() >= 0.5:
+            h, grown = h + 1, True
+        if c0 > 0 and Xm[r0:r0 + h, c0 - 1].mean() >= 0.5:
+            c0, w, grown = c0 - 1, w + 1, True
+        if c0 + w < n1 and Xm[r0:r0 + h, c0 + w].mean() >= 0.5:
+            w, grown = w + 1, True
+    return r0, c0, h, w
