@@ -12,7 +12,7 @@ from ._io import write_atomic
 from .errors import InputError
 
 __all__ = ["IMAGE_EXTENSIONS", "WRITABLE_EXTENSIONS", "read_image", "read_raw", "to_gray", "image_files", "view_names",
-           "output_image_name", "write_image"]
+           "output_image_name", "output_image_names", "write_image"]
 
 
 IMAGE_EXTENSIONS = (".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp", ".pgm", ".ppm", ".pnm")
@@ -133,11 +133,23 @@ WRITABLE_EXTENSIONS = (".png", ".tif", ".tiff", ".jpg", ".jpeg", ".bmp")
 
 
 def output_image_name(path) -> str:
-    """The file name an image derived from ``path`` is written under: the same stem, the same
-    format where OpenCV writes it (the extension in lower case), else PNG."""
+    """The file name an image derived from ``path`` is written under: the same name where OpenCV
+    writes its format (``IMG_1.JPG`` stays ``IMG_1.JPG``), else the stem with ``.png``."""
     p = Path(path)
-    ext = p.suffix.lower() if p.suffix.lower() in WRITABLE_EXTENSIONS else ".png"
-    return p.stem + ext
+    return p.name if p.suffix.lower() in WRITABLE_EXTENSIONS else p.stem + ".png"
+
+
+def output_image_names(files) -> list:
+    """:func:`output_image_name` of every file; two files that would be written under the same
+    name (``a/x.png``, ``b/x.png``) -> InputError naming them, before anything is written."""
+    out = [output_image_name(f) for f in files]
+    seen = {}
+    for f, name in zip(files, out):
+        if name in seen:
+            raise InputError(f"'{seen[name]}' and '{f}' would both be written as {name}; give images with "
+                             f"distinct names")
+        seen[name] = f
+    return out
 
 
 def write_image(path, image) -> None:

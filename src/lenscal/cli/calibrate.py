@@ -29,8 +29,10 @@ def _cmd_calibrate(args) -> int:
         if args.observations is not None:
             raise InputError("give either images (with --board) or --observations, not both")
         from ..observations import save_observations
-        if args.output_dir is not None:
-            check_output_dir(Path(args.output_dir))  # before the detection, not after
+        if args.output_dir is not None:  # before the detection, not after
+            from ..images import image_files, output_image_names
+            check_output_dir(Path(args.output_dir))
+            output_image_names(image_files(args.images))
         obs, failures = detect_from_args(args, with_failures=True)
         if args.save_observations:
             save_observations(obs, args.save_observations)

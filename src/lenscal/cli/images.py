@@ -6,7 +6,7 @@ import sys
 from pathlib import Path
 
 from ..errors import InputError
-from ..images import output_image_name, read_raw, write_image
+from ..images import image_files, output_image_names, read_raw, write_image
 from ..remap import undistort_image
 from .common import add_detect_options, check_alpha, detect_from_args
 
@@ -67,6 +67,7 @@ def undistort_files(calib, files, out_dir, maps, *, first=None, quiet=()):
     failures = {}
     done = 0
     w, h = calib.image_size
+    names = output_image_names(files)
     for i, p in enumerate(files):
         p = Path(p)
         try:
@@ -74,7 +75,7 @@ def undistort_files(calib, files, out_dir, maps, *, first=None, quiet=()):
             if img.shape[1] != w or img.shape[0] != h:
                 raise InputError(f"image is {img.shape[1]}x{img.shape[0]}, the model is for {w}x{h}")
             und = undistort_image(img, maps)
-            write_image(out_dir / output_image_name(p), und)
+            write_image(out_dir / names[i], und)
             done += 1
         except InputError as e:
             failures[p.name] = str(e)
@@ -91,9 +92,8 @@ def _cmd_undistort(args) -> int:
     if out_dir.exists() and not out_dir.is_dir():
         raise InputError(f"--output '{out_dir}' exists and is not a folder")
     check_alpha(args.alpha)
-    images = [Path(p) for p in args.images]
-    if not images:
-        raise InputError("give at least one image")
+    images = image_files(args.images)  # files, or folders of them
+    output_image_names(images)  # no two written under one name
     first = read_raw(images[0])  # fail early on an unreadable first image
     maps = undistort_maps(calib, new_camera="keep" if args.alpha is None else float(args.alpha))
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -143,7 +143,8 @@ def register_cli(sub) -> None:
     u = sub.add_parser("undistort", help="undistort images with a model",
                        description="Remap images to the ideal (pinhole) image of the model. The look-up tables "
                        "are built once; every image must have the model's size.")
-    u.add_argument("images", nargs="+", metavar="IMAGE", help="PNG/JPG/TIFF images")
+    u.add_argument("images", nargs="+", metavar="IMAGE",
+                   help="PNG/JPG/TIFF images, or folders of them (written under the same names)")
     u.add_argument("--model", required=True, metavar="FILE", help="lenscal.model/1 file")
     u.add_argument("--output", required=True, metavar="DIR", help="folder for the undistorted images")
     u.add_argument("--alpha", type=float, metavar="A",
