@@ -133,6 +133,8 @@ def _grid_detect(g, cols, rows, refiner):
         return complete[0], ""
     for pos in resume:  # the fillings cut short for the finer pass, which did not complete the board
         G, extra = _fit_window(pos, refiner, rows, cols)
+        if isinstance(extra, LargerBoard):
+            return None, extra
         if G is not None and extra == 0:
             return G, ""
         if G is not None and (best_G is None or extra < best_G[1]):
