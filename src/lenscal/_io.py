@@ -21,6 +21,15 @@ def write_atomic(path, data: str | bytes) -> None:
     folder = path.parent if str(path.parent) else Path(".")
     if not folder.is_dir():
         raise InputError(f"output folder '{folder}' does not exist")
+    if path.is_dir():
+        raise InputError(f"'{path}' is a folder, expected a file to write")
+    try:
+        _write_replace(path, folder, data)
+    except OSError as e:  # named by the file asked for, never by the temporary file beside it
+        raise type(e)(e.errno, e.strerror or str(e), str(path)) from None
+
+
+def _write_replace(path: Path, folder: Path, data) -> None:
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=folder)
     try:
         if isinstance(data, bytes):
@@ -53,8 +62,10 @@ def _reject_constant(name):
     raise ValueError(f"non-standard JSON number {name}")
 
 
-def read_json(path, what: str):
-    """Parse the JSON file ``path``; ``what`` names it in errors ("observations file")."""
+def read_json(path, what: str, *, nonfinite: bool = False):
+    """Parse the JSON file ``path``; ``what`` names it in errors ("observations file").
+    ``nonfinite``: NaN/Infinity (not JSON) are read as floats for the caller to refuse by place,
+    else they make the file invalid."""
     path = Path(path)
     try:
         text = path.read_text(encoding="utf-8")
@@ -67,7 +78,7 @@ def read_json(path, what: str):
     if not text.strip():
         raise InputError(f"{what} '{path}' is empty")
     try:
-        return json.loads(text, parse_constant=_reject_constant)
+        return json.loads(text, parse_constant=float if nonfinite else _reject_constant)
     except (json.JSONDecodeError, ValueError) as e:
         raise InputError(f"{what} '{path}' is not valid JSON ({e})") from None
 
