@@ -24,7 +24,8 @@ among the members fitted so far (:func:`_choose`) is the simplest unless a riche
 more than ``K_SE`` standard errors of the per-view differences; among members with as many
 coefficients, the fisheye family's first on a wide lens (held-out views cannot see the image
 corners, where the families part; a fisheye lens's projection is that family's), the polynomial's
-otherwise. The families' choices then compete the same way. Only candidates whose undistortion is
+otherwise. The families' choices then compete the same way, except that on a wide lens the
+fisheye family's choice stands unless another family's is better by the margin. Only candidates whose undistortion is
 one-to-one over the whole image (:func:`lenscal.models.one_to_one.check_one_to_one`; coarse while
 searching, dense for the pick) may be chosen. Fewer views than ``MIN_CV_VIEWS`` (6; leave-one-out
 on 3-4 training views is too noisy to rank models): the Bayesian information criterion on the
@@ -317,12 +318,17 @@ def _move_ok(to, cur, n_obs, with_cv):
     return _better(to, cur, n_obs, with_cv, k_se=0.0)
 
 
-def _choose(cands, n_obs, with_cv, prefer=None):
+def _choose(cands, n_obs, with_cv, prefer=None, prefer_first=False):
     """Among admissible candidates (e.g. each family's choice): the simplest, replaced by a richer
     one (in order of coefficients) whenever that one is better (:func:`_better`). Among equally
-    many coefficients the ``prefer``-red family comes first (then the lower error)."""
+    many coefficients the ``prefer``-red family comes first (then the lower error);
+    ``prefer_first``: the ``prefer``-red family's candidate starts, whatever its coefficients, and
+    another replaces it only when better by the margin."""
     order = sorted(cands, key=lambda c: (c.n_coeffs, c.family != prefer,
                                          c.heldout_sse.sum() if c.heldout_sse is not None else c.train_sse))
+    if prefer_first and any(c.family == prefer for c in order):
+        first = next(c for c in order if c.family == prefer)
+        order = [first] + [c for c in order if c is not first]
     cur = order[0]
     for c in order[1:]:
         if _better(c, cur, n_obs, with_cv):
@@ -494,7 +500,10 @@ def select_model(obs, *, scale="auto", refine_options=None, families=("polynomia
     finalists = [c for c in chosen.values() if c is not None]
     prefer = "fisheye" if wide_lens else "polynomial"
     while finalists:
-        pick = _choose(finalists, n_obs, with_cv, prefer)  # each finalist is fitted; the dense check decides
+        # on a wide lens the fisheye family's choice stands unless another is better by the margin:
+        # held-out views cannot see the image corners, where the families part (a polynomial that
+        # ties it on the boards extrapolates 20-100x worse there on a simulated fisheye)
+        pick = _choose(finalists, n_obs, with_cv, prefer, prefer_first=wide_lens)
         if _admissible(pick, obs, observed, dense=True):
             break
         reasons[pick.family] = f"{pick.name}: {pick.one_to_one.reason}"
