@@ -15,6 +15,7 @@ from ._io import dumps, jsonable, read_json, write_atomic
 from .board import Board
 from .errors import InputError
 from .models import DistortionModel, model_from_dict
+from .uncertainty import GRID, field_std, image_grid, theta_covariance
 
 __all__ = ["Calibration", "save_model", "load_model", "FORMAT_MODEL"]
 
@@ -85,6 +86,32 @@ class Calibration:
             Distorted pixels; NaN where the model's iterative direction did not converge.
         """
         return self.distortion.distort(q_ideal, jacobians)
+
+    def theta_covariance(self) -> np.ndarray:
+        """Covariance (P + 2, P + 2) of ``distortion.theta`` from the final fit, the other
+        parameters (K and poses, or the homographies) marginalised, the noise from the residuals:
+        ``diagnostics["distortion_fit"]["uncertainty_view_noise"]`` (each view's own noise level,
+        hmldc's full refinement) or else ``["uncertainty"]`` (one pooled noise level). InputError
+        when the diagnostics hold neither (the method gives none)."""
+        fit = self.diagnostics.get("distortion_fit")
+        fit = fit if isinstance(fit, dict) else {}
+        u = fit.get("uncertainty_view_noise", fit.get("uncertainty"))
+        if not isinstance(u, dict):
+            raise InputError(f"the calibration ({self.method or 'unknown method'}) holds no covariance of its "
+                             f"distortion (diagnostics.distortion_fit.uncertainty); hmldc gives one")
+        return theta_covariance(self.distortion, u)
+
+    def field_std(self, q, *, gauge=None):
+        """Standard deviation (N,) px of the ideal position of each distorted pixel ``q`` (N, 2),
+        up to the best homography over ``gauge`` (distorted px (M, 2); default the 33 x 25 grid of
+        the whole image, as the field error's): ``sqrt(trace)`` of its 2x2 covariance, so that the
+        RMS over the grid predicts the field error's RMS (:mod:`lenscal.uncertainty`). It covers
+        the noise, not the model error. NaN where the model cannot undistort."""
+        q = np.asarray(q, float)
+        if q.ndim != 2 or q.shape[1] != 2:
+            raise InputError(f"`q` must be (N, 2) pixels, got shape {q.shape}")
+        g = image_grid(self.image_size, *GRID) if gauge is None else gauge
+        return field_std(self.distortion, self.theta_covariance(), q, gauge=g)
 
     @property
     def K(self):

@@ -10,17 +10,11 @@ from ..errors import InputError
 from ..estimation.pinhole import apply_homography, project
 from ..models import DistortionModel
 from ..observations import Observations
+from ..uncertainty import image_grid, inside_polygon
 from .truth import as_truth, check_calibration, check_compatible, size_label
 
 __all__ = ["image_grid", "field_error", "field_errors", "training_region", "inside_polygon", "best_homography",
            "training_corners_from_poses"]
-
-
-def image_grid(image_size, nx=33, ny=25) -> np.ndarray:
-    """(nx*ny, 2) pixels spanning the whole image, corners included, row-major."""
-    w, h = image_size
-    u, v = np.meshgrid(np.linspace(0, w - 1, nx), np.linspace(0, h - 1, ny))
-    return np.column_stack([u.ravel(), v.ravel()])
 
 
 def best_homography(src, dst):
@@ -66,15 +60,6 @@ def training_region(train) -> np.ndarray:
     except Exception:  # qhull: all points collinear
         raise InputError("the training corners are collinear; they cover no region") from None
     return pts[hull.vertices]
-
-
-def inside_polygon(points, polygon):
-    """Points (N, 2) inside (or on) the convex, counter-clockwise ``polygon`` (M, 2)."""
-    a = np.asarray(polygon, float)
-    e = np.roll(a, -1, axis=0) - a  # edges
-    rel = np.asarray(points, float)[:, None, :] - a[None]
-    cross = e[None, :, 0] * rel[..., 1] - e[None, :, 1] * rel[..., 0]
-    return np.all(cross >= -1e-9, axis=1)
 
 
 def training_corners_from_poses(calib):

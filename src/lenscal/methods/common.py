@@ -12,10 +12,11 @@ from ..calibration import Calibration
 from ..errors import EstimationError, InputError
 from ..estimation.pinhole import apply_homography, calibrate_from_homographies, fit_homographies_dlt
 from ..models import DistortionModel, PolynomialModel, make_model
+from ..uncertainty import field_uncertainty
 from .fit import fit_closed_form
 
 __all__ = ["FAMILY_DEFAULTS", "model_config", "model_template", "initial_model", "pinhole_start", "refine",
-           "fit_full", "finish", "record_refinement", "centre_border_warning", "fit_summary"]
+           "fit_full", "finish", "record_refinement", "centre_border_warning", "fit_summary", "add_field_uncertainty"]
 
 
 FAMILY_DEFAULTS = {
@@ -132,13 +133,31 @@ def finish(obs, model, K, rvecs, tvecs, method, options, diagnostics, t0) -> Cal
         old = model
         model = model.rescaled(float(np.sqrt(K[0, 0] * K[1, 1])))
         for u in (diagnostics.get("distortion_fit", {}).get("uncertainty"),
-                  diagnostics.get("refine", {}).get("uncertainty")):
+                  diagnostics.get("refine", {}).get("uncertainty"),
+                  diagnostics.get("distortion_fit", {}).get("uncertainty_view_noise"),
+                  diagnostics.get("refine", {}).get("uncertainty_view_noise")):
             if u is not None:
                 _rescale_uncertainty(u, old, model)
     poses = {v.name: {"rvec": rvecs[j].tolist(), "tvec": tvecs[j].tolist()} for j, v in enumerate(obs.views)}
     diagnostics["seconds"] = time.perf_counter() - t0
     return Calibration(distortion=model, image_size=obs.image_size, camera_matrix=K, board=obs.board,
                        method=method, options=options, diagnostics=diagnostics, poses=poses)
+
+
+def add_field_uncertainty(calib: Calibration, obs) -> Calibration:
+    """``calib`` with ``diagnostics["field_uncertainty"]`` (:func:`lenscal.uncertainty.field_uncertainty`):
+    the fit's covariance of the distortion propagated to the ideal image up to a homography, over
+    the whole image and inside the hull of the corners of ``obs`` (the inliers fitted); its
+    seconds in ``seconds``. Nothing when the diagnostics hold no covariance."""
+    t = time.perf_counter()
+    try:
+        cov = calib.theta_covariance()
+        fu = field_uncertainty(calib.distortion, cov, calib.image_size, corners=obs.corners().reshape(-1, 2))
+    except (InputError, np.linalg.LinAlgError, ValueError):
+        return calib
+    fu["seconds"] = time.perf_counter() - t
+    calib.diagnostics["field_uncertainty"] = fu
+    return calib
 
 
 def record_refinement(diagnostics, rf, obs, fix_centre):
@@ -154,6 +173,8 @@ def record_refinement(diagnostics, rf, obs, fix_centre):
         fit.update({k: d[k] for k in ("success", "status", "message", "iterations", "cost", "rms_px")},
                    view_rms_px=dict(zip(obs.names, d["view_rms_px"])), noise_estimate_px=d["noise_px"],
                    uncertainty=_marginal(d["uncertainty"], rf.model.theta_names))
+        if "uncertainty_view_noise" in d:
+            fit["uncertainty_view_noise"] = _marginal(d["uncertainty_view_noise"], rf.model.theta_names)
         if not d["success"]:
             warnings.append(f"distortion fit did not converge: {d['message']}")
     # a view fitting far worse than the rest (RMS over 4x the median view's and over 0.5 px; the

@@ -16,8 +16,8 @@ from ..errors import EstimationError, InputError
 from ..observations import Observations
 from .._checks import check_int
 from ..models.one_to_one import check_one_to_one
-from .common import (finish, fit_full, fit_summary, initial_model, model_config, model_template, pinhole_start,
-                     record_refinement)
+from .common import (add_field_uncertainty, finish, fit_full, fit_summary, initial_model, model_config,
+                     model_template, pinhole_start, record_refinement)
 from .common import refine as refine_stage
 from .outliers import K_SIGMA, clean, outlier_list, without
 from .select import BASE_MEMBER, check_support, describe, fit_from_anchor, select_model
@@ -152,7 +152,7 @@ def hmldc(obs: Observations, *, model="auto", radial=None, tangential=None, pris
     if warnings:
         diag["warnings"] = warnings
     record_refinement(diag, rf, obs, fix_centre)
-    return finish(obs, rf.model, rf.K, rf.rvecs, rf.tvecs, "hmldc", options, diag, t0)
+    return add_field_uncertainty(finish(obs, rf.model, rf.K, rf.rvecs, rf.tvecs, "hmldc", options, diag, t0), obs)
 
 
 ANCHOR_MEMBER = {"radial": 4, "tangential": True, "prism": False}  # the polynomial start of a forced wide family
@@ -215,4 +215,4 @@ def _homography_constrained(obs, template, options, t0, *, fix_centre, centre_si
         diag["warnings"] = [f"distortion fit did not converge: {fit.lm.message}"]
     pin = pinhole_start(obs, m, fit.homographies, ml_iterations=50)
     diag["pinhole_rms_px"] = pin.rms
-    return finish(obs, m, pin.K, pin.rvecs, pin.tvecs, "hmldc", options, diag, t0)
+    return add_field_uncertainty(finish(obs, m, pin.K, pin.rvecs, pin.tvecs, "hmldc", options, diag, t0), obs)

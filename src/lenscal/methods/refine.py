@@ -365,7 +365,37 @@ def refine_full(q_views, p_board, model: DistortionModel, K, rvecs, tvecs, *, im
     sigma2 = 2 * res.cost / max(2 * N - len(res.x), 1)
     names = ["fx", "fy", "cx", "cy"] + [model.theta_names[i] for i in free]
     diag["uncertainty"] = theta_uncertainty(S, names, sigma2)
+    if loss == "linear":
+        residual = residual_exact if exact else residual_first_order
+        diag["uncertainty_view_noise"] = _view_noise_uncertainty(residual, res, T, names, starts, counts, dof)
     return FullRefinement(model.with_theta(theta), Kx, poses[:, :3].copy(), poses[:, 3:].copy(), diag)
+
+
+def _view_noise_uncertainty(residual, res, T, names, starts, counts, dof):
+    """The covariance of (fx, fy, cx, cy, free theta) with each view's own noise level: the
+    least-squares sandwich ``A^-1 (J^T V J) A^-1`` (``A = J^T J`` with the prior and barrier
+    rows, ``V`` the per-residual variance: view j's ``sigma_j^2 = sum r_j^2 / (2 n_j) * 2N / dof``,
+    the prior's rows the overall ``sigma^2``); the poses marginalised, internal parameters -> theta
+    (``T``). The noise grows with the board's tilt (the simulation's doubles at 70 degrees): one
+    pooled sigma under-predicts the spread of the distortion, which the steep views determine
+    most. Same keys as :func:`lenscal.methods.fit.theta_uncertainty`, ``sigma_px`` per view."""
+    r, jac = residual(res.x, True)
+    M = 2 * int(np.sum(counts))
+    e = np.add.reduceat(r[:M] ** 2, starts[:-1])
+    s2 = e / (2 * counts) * (M / dof)
+    v = np.concatenate([np.repeat(s2, 2 * counts), np.full(len(r) - M, float(np.sum(e) / dof))])
+    meat, _ = jac.normal(r, v)
+    A = np.asarray(res.normal_matrix)
+    ng = T.shape[0]
+    try:
+        X = np.linalg.solve(A, np.eye(len(A))[:, :ng])  # the first ng columns of A^-1
+    except np.linalg.LinAlgError:
+        X = np.linalg.pinv(A)[:, :ng]
+    C = T @ (X.T @ meat @ X) @ T.T
+    std = np.sqrt(np.clip(np.diag(C), 0, None))
+    d = np.where(std > 0, std, 1)
+    return {"names": list(names), "std": std.tolist(), "correlation": (C / np.outer(d, d)).tolist(),
+            "sigma_px": np.sqrt(s2).tolist(), "noise": "per view (sandwich)"}
 
 
 @dataclass(frozen=True)

@@ -1,0 +1,174 @@
+"""The uncertainty of the distortion field (noise only): the fit's covariance of the distortion
+parameters propagated to the ideal position of every pixel, up to a homography.
+
+Any homography of an ideal image is equally pinhole, so, as the field error
+(:func:`lenscal.evaluation.field.field_error`) does, the best homography over a *gauge* set of
+pixels is removed first. Linearised: a parameter change ``d`` moves the ideal points by
+``J(q) d`` (``J = dU/dtheta``); the best homography change over the gauge pixels ``G`` (8-dof,
+least squares in ideal pixels, as the field error's) is ``T(q) a`` with
+``a = argmin |J_G d + T_G a|``, so what is left at ``q`` is ``Jt(q) d`` with
+
+    Jt(q) = J(q) - T(q) (T_G^T T_G)^-1 T_G^T J_G          (:func:`gauge_free_jacobian`)
+
+``T`` the homography's tangent at the identity (evaluated at the ideal points). On ``q = G`` this
+is the projection of ``J_G`` onto the orthogonal complement of the homography tangent space: a
+pure homography perturbation gives zero. The per-pixel 2x2 covariance is ``Jt C Jt^T`` (``C`` the
+covariance of theta: the distortion block of ``sigma^2 (J^T J)^-1`` of the final fit, the other
+parameters marginalised); its scalar is ``sqrt(trace)``, the expected length of the residual
+displacement, so that the RMS over a grid of :func:`field_std` predicts the RMS of the field
+error (the root mean square of ``|A(U_est(q)) - U_true(q)|``) over the same grid and gauge. Pixels
+of the ideal image (scaled like the distorted image, as the field error's). It covers the noise,
+not the model error (a model too poor for the lens, a board that is not flat).
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from .errors import InputError
+from .models import DistortionModel
+
+__all__ = ["GRID", "REGION_GRID", "NOTE", "image_grid", "inside_polygon", "convex_hull", "theta_covariance",
+           "homography_tangent", "gauge_free_jacobian", "field_covariance", "field_std", "field_uncertainty"]
+
+GRID = (33, 25)          # the whole-image grid of the field error
+REGION_GRID = (65, 49)   # the grid whose points inside the training boards' hull make the region
+NOTE = "covers noise, not model error"
+
+
+def image_grid(image_size, nx=33, ny=25) -> np.ndarray:
+    """(nx*ny, 2) pixels spanning the whole image, corners included, row-major."""
+    w, h = image_size
+    u, v = np.meshgrid(np.linspace(0, w - 1, nx), np.linspace(0, h - 1, ny))
+    return np.column_stack([u.ravel(), v.ravel()])
+
+
+def inside_polygon(points, polygon):
+    """Points (N, 2) inside (or on) the convex, counter-clockwise ``polygon`` (M, 2)."""
+    a = np.asarray(polygon, float)
+    e = np.roll(a, -1, axis=0) - a  # edges
+    rel = np.asarray(points, float)[:, None, :] - a[None]
+    cross = e[None, :, 0] * rel[..., 1] - e[None, :, 1] * rel[..., 0]
+    return np.all(cross >= -1e-9, axis=1)
+
+
+def convex_hull(points):
+    """Counter-clockwise convex hull (M, 2) of the finite ``points`` (N, 2); None when they
+    cover no region (fewer than 3, or collinear)."""
+    from scipy.spatial import ConvexHull
+    pts = np.asarray(points, float).reshape(-1, 2)
+    pts = pts[np.all(np.isfinite(pts), 1)]
+    if len(pts) < 3:
+        return None
+    try:
+        hull = ConvexHull(pts)
+    except Exception:  # qhull: all points collinear
+        return None
+    return pts[hull.vertices]
+
+
+def theta_covariance(model: DistortionModel, uncertainty: dict) -> np.ndarray:
+    """Covariance (P + 2, P + 2) of ``model.theta`` from an uncertainty dict of the fit
+    (:func:`lenscal.methods.fit.theta_uncertainty`: ``names``, ``std``, ``correlation``, on the
+    model's own scale); parameters it does not name (a fixed centre) have zero variance."""
+    try:
+        names = list(uncertainty["names"])
+        std = np.asarray(uncertainty["std"], float)
+        corr = np.asarray(uncertainty["correlation"], float)
+    except (KeyError, TypeError, ValueError):
+        raise InputError("the uncertainty needs `names`, `std` and `correlation`") from None
+    if std.shape != (len(names),) or corr.shape != (len(names), len(names)):
+        raise InputError(f"the uncertainty's `std` {std.shape} and `correlation` {corr.shape} do not match its "
+                         f"{len(names)} names")
+    theta_names = list(model.theta_names)
+    unknown = [n for n in names if n not in theta_names]
+    if unknown:
+        raise InputError(f"the uncertainty names {', '.join(unknown)}, not parameters of the {model.name} model "
+                         f"({', '.join(theta_names)})")
+    idx = [theta_names.index(n) for n in names]
+    C = np.zeros((len(theta_names), len(theta_names)))
+    C[np.ix_(idx, idx)] = corr * np.outer(std, std)
+    return C
+
+
+def _normalisation(u):
+    """Centre and scale of the points ``u`` (N, 2): the homography's tangent is built on
+    ``(u - c) / s`` for conditioning (the tangent space itself does not depend on it)."""
+    c = np.mean(u, 0)
+    s = float(np.sqrt(np.mean(np.sum((u - c) ** 2, 1)))) or 1.0
+    return c, s
+
+
+def homography_tangent(u, norm=None) -> np.ndarray:
+    """(N, 2, 8) derivative of ``H(u)`` at ``H = I`` (the 8 entries of ``H`` but the last),
+    in the normalised coordinates ``norm = (c, s)``, scaled back to pixels: a basis of every
+    infinitesimal homography's displacement of the points ``u`` (N, 2)."""
+    c, s = _normalisation(u) if norm is None else norm
+    x, y = ((u - c) / s).T
+    one, zero = np.ones_like(x), np.zeros_like(x)
+    du = np.stack([x, y, one, zero, zero, zero, -x * x, -x * y], 1)
+    dv = np.stack([zero, zero, zero, x, y, one, -x * y, -y * y], 1)
+    return s * np.stack([du, dv], 1)
+
+
+def gauge_free_jacobian(model: DistortionModel, q, gauge) -> np.ndarray:
+    """``Jt(q)`` (N, 2, P + 2): the change of the ideal point of each distorted pixel ``q`` (N, 2) per
+    parameter of ``model``, after the best homography change over the ``gauge`` pixels (M, 2) is
+    removed (see the module's docstring). NaN rows where the model cannot undistort ``q``;
+    gauge pixels it cannot undistort are left out of the gauge."""
+    gauge = np.asarray(gauge, float).reshape(-1, 2)
+    ug, _, Jg = model.undistort(gauge, jacobians=True)
+    ok = np.all(np.isfinite(ug), 1) & np.all(np.isfinite(Jg), (1, 2))
+    if ok.sum() < 5:
+        raise InputError(f"the gauge needs at least 5 pixels the model can undistort, got {int(ok.sum())}")
+    norm = _normalisation(ug[ok])
+    T_all = homography_tangent(ug, norm)
+    Tg = T_all[ok].reshape(-1, 8)
+    P = Jg.shape[2]
+    # (8, P): the best homography change per parameter direction (8x8 normal equations, normalised)
+    coef = np.linalg.solve(Tg.T @ Tg, Tg.T @ Jg[ok].reshape(-1, P))
+    q = np.asarray(q, float).reshape(-1, 2)
+    if q.shape == gauge.shape and np.array_equal(q, gauge):
+        return Jg - T_all @ coef
+    uq, _, Jq = model.undistort(q, jacobians=True)
+    return Jq - homography_tangent(uq, norm) @ coef
+
+
+def field_covariance(model: DistortionModel, cov, q, *, gauge) -> np.ndarray:
+    """(N, 2, 2) covariance px^2 of the ideal point of each pixel ``q`` (N, 2), up to the best
+    homography over ``gauge``; ``cov`` (P + 2, P + 2) the covariance of ``model.theta``."""
+    Jt = gauge_free_jacobian(model, q, gauge)
+    cov = np.asarray(cov, float)
+    if cov.shape != (Jt.shape[2],) * 2:
+        raise InputError(f"`cov` must be {Jt.shape[2]}x{Jt.shape[2]} (the model's theta), got {cov.shape}")
+    return Jt @ cov @ Jt.transpose(0, 2, 1)
+
+
+def field_std(model: DistortionModel, cov, q, *, gauge) -> np.ndarray:
+    """(N,) px: ``sqrt(trace)`` of :func:`field_covariance`, the expected length of the residual
+    displacement of each pixel's ideal point (its RMS over a grid predicts the field error's)."""
+    C = field_covariance(model, cov, q, gauge=gauge)
+    return np.sqrt(np.clip(C[:, 0, 0] + C[:, 1, 1], 0, None))
+
+
+def field_uncertainty(model: DistortionModel, cov, image_size, *, corners=None) -> dict:
+    """The summary stored as ``diagnostics["field_uncertainty"]``: ``rms_px`` and ``max_px`` of
+    :func:`field_std` over the whole-image grid (:data:`GRID`, gauge the same grid, as the field
+    error's ``image``), ``board_rms_px`` / ``board_max_px`` over the pixels of :data:`REGION_GRID`
+    inside the convex hull of ``corners`` (the training corners, distorted px; gauge those
+    pixels, as the field error's ``train_region``; None without them), and the ``note``."""
+    grid = image_grid(image_size, *GRID)
+    s = field_std(model, cov, grid, gauge=grid)
+    ok = np.isfinite(s)
+    out = {"rms_px": float(np.sqrt(np.mean(s[ok] ** 2))), "max_px": float(np.max(s[ok])),
+           "board_rms_px": None, "board_max_px": None, "grid": list(GRID), "failed": int((~ok).sum()),
+           "note": NOTE}
+    hull = None if corners is None else convex_hull(corners)
+    if hull is not None:
+        region = image_grid(image_size, *REGION_GRID)
+        pts = region[inside_polygon(region, hull)]
+        if len(pts) >= 8:
+            sb = field_std(model, cov, pts, gauge=pts)
+            sb = sb[np.isfinite(sb)]
+            out.update(board_rms_px=float(np.sqrt(np.mean(sb ** 2))), board_max_px=float(np.max(sb)),
+                       board_points=int(len(sb)))
+    return out
