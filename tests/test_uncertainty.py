@@ -10,7 +10,6 @@ from lenscal.evaluation import field_error
 from lenscal.evaluation.synthetic import simulate
 from lenscal.methods import calibrate
 from lenscal.models import PolynomialModel
-from lenscal.observations import Observations, View
 from lenscal.uncertainty import (GRID, field_std, field_uncertainty, gauge_free_jacobian, homography_tangent,
                                  image_grid, theta_covariance)
 
@@ -163,29 +162,31 @@ def test_theta_covariance_rejects_a_foreign_parameter():
     assert C[0, 0] == pytest.approx(0.01) and C[0, 4] == pytest.approx(0.1) and C[5, 5] == 0
 
 
-def _noisy(sim0, tilts, rng, sigma):
-    views = [View(v.name, v.corners + rng.normal(0, sigma * (1 + t / 70), v.corners.shape))
-             for v, t in zip(sim0.train.views, tilts)]
-    return Observations(sim0.train.image_size, sim0.train.board, views)
+TRUE_MODEL = {"hard": {"radial": 2}, "soft": {"radial": 1, "tangential": False}}  # each lens's own model
 
 
-def test_monte_carlo_predicted_matches_measured_field_error():
-    """One geometry (the hard lens, 8 views), 10 noise draws as the simulation's (sigma 0.5 px
-    growing to 1 px at 70 deg), the true model: the predicted RMS must be within [0.7, 1.4] of the
-    measured RMS field error (same grid, same gauge). The same number without the gauge removed
-    (the raw propagation of the covariance to the ideal points) is far outside the band."""
-    sim0 = simulate("hard", 0.0, rng=2, n_train=8, n_test=0)
-    tilts = [v["tilt_deg"] for v in sim0.views]
+@pytest.mark.parametrize("level", ["hard", "soft"])
+def test_monte_carlo_predicted_matches_measured_field_error(level):
+    """The issue's target: ``simulate(level, 0.5, rng=seed)`` (8 training views to stay fast; the
+    benchmark runs the full 15 and the default model choice), the lens's own model forced (noise
+    only: the prediction covers no model error), 16 seeds. Predicted RMS over the 33 x 25 grid vs
+    the measured field error against the truth (same grid, same homography gauge): the mean-square
+    per-seed ratio ``1 / sqrt(mean((measured / predicted)^2))`` and the ratio of the mean prediction
+    to the RMS measurement must both lie in [0.75, 1.33]. (The plain mean of per-seed
+    predicted / measured is biased upwards, E[1/x] > 1/E[x]: a seed's field error has few degrees
+    of freedom.) Without the gauge removed, the raw propagation is far outside the band."""
     grid = image_grid(SIZE, *GRID)
     pred, meas, raw = [], [], []
-    for d in range(10):
-        obs = _noisy(sim0, tilts, np.random.default_rng(100 + d), 0.5)
-        c = calibrate(obs, method="hmldc", radial=2)
+    for seed in range(16):
+        s = simulate(level, 0.5, rng=seed, n_train=8, n_test=0)
+        c = calibrate(s.train, method="hmldc", **TRUE_MODEL[level])
         pred.append(c.diagnostics["field_uncertainty"]["rms_px"])
-        meas.append(field_error(c.distortion, sim0.camera.distortion, SIZE)["rms"])
+        meas.append(field_error(c.distortion, s.camera.distortion, SIZE)["rms"])
         _, _, J = c.distortion.undistort(grid, jacobians=True)
         C = J @ c.theta_covariance() @ J.transpose(0, 2, 1)
         raw.append(float(np.sqrt(np.mean(C[:, 0, 0] + C[:, 1, 1]))))
-    ratio = np.mean(pred) / np.sqrt(np.mean(np.square(meas)))
-    assert 0.7 < ratio < 1.4, (ratio, pred, meas)
-    assert np.mean(raw) / np.sqrt(np.mean(np.square(meas))) > 3
+    pred, meas = np.array(pred), np.array(meas)
+    per_seed = 1 / np.sqrt(np.mean((meas / pred) ** 2))
+    pooled = np.mean(pred) / np.sqrt(np.mean(meas ** 2))
+    assert 0.75 <= per_seed <= 1.33 and 0.75 <= pooled <= 1.33, (per_seed, pooled, pred, meas)
+    assert np.mean(raw) / np.sqrt(np.mean(meas ** 2)) > 3
