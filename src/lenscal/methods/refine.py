@@ -18,7 +18,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..estimation.lm import BlockJacobian, add_dense_rows, levenberg_marquardt
+from ..estimation.lm import BlockJacobian, add_dense_rows, levenberg_marquardt, robust_loss
 from ..estimation.pinhole import project_views, rodrigues, rotation_left_jacobian
 from ..errors import EstimationError
 from ..models import DistortionModel
@@ -365,27 +365,42 @@ def refine_full(q_views, p_board, model: DistortionModel, K, rvecs, tvecs, *, im
     sigma2 = 2 * res.cost / max(2 * N - len(res.x), 1)
     names = ["fx", "fy", "cx", "cy"] + [model.theta_names[i] for i in free]
     diag["uncertainty"] = theta_uncertainty(S, names, sigma2)
-    if loss == "linear":
-        residual = residual_exact if exact else residual_first_order
-        diag["uncertainty_view_noise"] = _view_noise_uncertainty(residual, res, T, names, starts, counts, dof)
+    residual = residual_exact if exact else residual_first_order
+    diag["uncertainty_view_noise"] = _view_noise_uncertainty(residual, res, T, names, starts, counts, dof,
+                                                             loss, f_scale)
     return FullRefinement(model.with_theta(theta), Kx, poses[:, :3].copy(), poses[:, 3:].copy(), diag)
 
 
-def _view_noise_uncertainty(residual, res, T, names, starts, counts, dof):
+def _view_noise_uncertainty(residual, res, T, names, starts, counts, dof, loss="linear", f_scale=1.0):
     """The covariance of (fx, fy, cx, cy, free theta) with each view's own noise level: the
-    least-squares sandwich ``A^-1 (J^T V J) A^-1`` (``A = J^T J`` with the prior and barrier
-    rows, ``V`` the per-residual variance: view j's ``sigma_j^2 = sum r_j^2 / (2 n_j) * 2N / dof``,
-    the prior's rows the overall ``sigma^2``); the poses marginalised, internal parameters -> theta
-    (``T``). The noise grows with the board's tilt (the simulation's doubles at 70 degrees): one
-    pooled sigma under-predicts the spread of the distortion, which the steep views determine
-    most. Same keys as :func:`lenscal.methods.fit.theta_uncertainty`, ``sigma_px`` per view."""
+    M-estimator's sandwich ``A^-1 (J^T W V W J) A^-1`` (``A`` the cost's Gauss-Newton Hessian with
+    the prior and barrier rows: ``J^T J`` for the linear loss, ``J^T (rho' + z rho'') J`` for a
+    robust one; ``W = rho'`` its weights at the solution, 1 for the linear loss; ``V`` the
+    per-residual variance: view j's ``sigma_j^2 = sum w^2 r^2 / sum w^2`` over its residuals,
+    times ``2N / dof``; the prior's rows the overall ``sigma^2``); the poses marginalised,
+    internal parameters -> theta (``T``). The noise grows with the board's tilt (the simulation's
+    doubles at 70 degrees): one pooled sigma under-predicts the spread of the distortion, which the
+    steep views determine most. Same keys as :func:`lenscal.methods.fit.theta_uncertainty`,
+    ``sigma_px`` per view."""
     r, jac = residual(res.x, True)
     M = 2 * int(np.sum(counts))
-    e = np.add.reduceat(r[:M] ** 2, starts[:-1])
-    s2 = e / (2 * counts) * (M / dof)
-    v = np.concatenate([np.repeat(s2, 2 * counts), np.full(len(r) - M, float(np.sum(e) / dof))])
+    if loss == "linear":
+        w = np.ones(len(r))
+        A = np.asarray(res.normal_matrix)
+    else:  # per corner (the loss groups the two coordinates), as the LM's
+        z = (r * r).reshape(-1, 2).sum(1) / f_scale ** 2
+        _, d1 = robust_loss(z, loss)
+        d2 = -1 / (1 + z) ** 2 if loss == "cauchy" else np.where(z <= 1, 0.0, -0.5 * np.fmax(z, 1) ** -1.5)
+        w = np.repeat(d1, 2)
+        # the cost's Hessian: J^T (rho' I + 2 rho'' r r^T / f^2) J, the 2x2 block taken isotropic
+        # (its expectation for isotropic noise): rho' + z rho''; the IRLS J^T W J alone is too stiff
+        A = jac.normal(r, np.repeat(d1 + z * d2, 2))[0]
+    w2 = w[:M] ** 2
+    e = np.add.reduceat(w2 * r[:M] ** 2, starts[:-1])
+    s2 = e / np.add.reduceat(w2, starts[:-1]) * (M / dof)
+    sigma2 = float(np.sum(e) / np.sum(w2) * (M / dof))
+    v = np.concatenate([np.repeat(s2, 2 * counts) * w2, np.full(len(r) - M, sigma2) * w[M:] ** 2])
     meat, _ = jac.normal(r, v)
-    A = np.asarray(res.normal_matrix)
     ng = T.shape[0]
     try:
         X = np.linalg.solve(A, np.eye(len(A))[:, :ng])  # the first ng columns of A^-1
@@ -395,7 +410,7 @@ def _view_noise_uncertainty(residual, res, T, names, starts, counts, dof):
     std = np.sqrt(np.clip(np.diag(C), 0, None))
     d = np.where(std > 0, std, 1)
     return {"names": list(names), "std": std.tolist(), "correlation": (C / np.outer(d, d)).tolist(),
-            "sigma_px": np.sqrt(s2).tolist(), "noise": "per view (sandwich)"}
+            "sigma_px": np.sqrt(s2).tolist(), "noise": "per view (sandwich)", "loss": loss}
 
 
 @dataclass(frozen=True)
