@@ -22,6 +22,10 @@ def test_simulate_calibrate_undistort(simdir, tmp_path, capsys):
                  "--output", str(model)]) == 0
     calib = load_model(model)
     assert calib.method == "hmldc" and calib.camera_matrix is not None
+    fu = calib.diagnostics["field_uncertainty"]
+    err = capsys.readouterr().err
+    assert f"field uncertainty (std of each pixel's undistorted position up to a homography; covers noise, not " \
+           f"model error): RMS {fu['rms_px']:.4f} px over the image" in err
     pts = tmp_path / "pts.csv"
     pts.write_text("u,v\n10,20\n320.5,240.25\n")
     out = tmp_path / "ideal.csv"

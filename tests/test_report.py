@@ -168,8 +168,9 @@ def test_page_is_well_formed_with_every_section(page):
 
 def test_every_image_is_an_embedded_valid_png(page):
     p = _parse(page)
-    # coverage, residuals (all, per view), distortion, per-view bars, truth field, correlation, export, image
-    assert len(p.imgs) == 9
+    # coverage, residuals (all, per view), distortion, field uncertainty, per-view bars, truth field, correlation,
+    # export, image
+    assert len(p.imgs) == 10
     for a in p.imgs:
         data = _decode_img(a["src"])
         w, h = _png_info(data)
@@ -220,6 +221,24 @@ def test_numbers_come_from_evaluate_and_export(page, calib, sim):
     assert "plumb_bob" in text and "rational_polynomial" in text
     assert "exaggerated" in text  # the residual arrows state their scale
     assert "distortion centre" in text and "image centre" in text
+
+
+def test_field_uncertainty_section(page, calib):
+    """The map with the boards' hull, the numbers of diagnostics.field_uncertainty, the summary tile,
+    and plainly: noise only, not model error."""
+    i = page.index('<section id="uncertainty">')
+    sec = page[i:page.index("</section>", i)]
+    assert "covers noise, not model error" in sec and "hull" in sec and "<img" in sec
+    fu = calib.diagnostics["field_uncertainty"]
+    assert f"{fu['rms_px']:.3g}&nbsp;px" in sec and f"{fu['board_rms_px']:.3g}&nbsp;px" in sec
+    assert "field uncertainty (RMS, noise only)" in page
+
+
+def test_field_uncertainty_section_without_a_covariance(calib, sim):
+    bare = dataclasses.replace(calib, diagnostics={})
+    html = make_report(bare, sim.train)
+    i = html.index('<section id="uncertainty">')
+    assert "No prediction of the field uncertainty" in html[i:html.index("</section>", i)]
 
 
 def test_uncertainty_is_on_the_models_scale(calib):

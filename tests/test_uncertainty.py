@@ -190,3 +190,19 @@ def test_monte_carlo_predicted_matches_measured_field_error(level):
     pooled = np.mean(pred) / np.sqrt(np.mean(meas ** 2))
     assert 0.75 <= per_seed <= 1.33 and 0.75 <= pooled <= 1.33, (per_seed, pooled, pred, meas)
     assert np.mean(raw) / np.sqrt(np.mean(meas ** 2)) > 3
+
+
+def test_a_degenerate_covariance_is_reported_not_a_number(fitted, monkeypatch):
+    """When the covariance cannot be propagated, diagnostics.field_uncertainty holds None and the
+    reason; the CLI line says so."""
+    from lenscal.methods.common import add_field_uncertainty
+    from lenscal.uncertainty import summary_line
+    s, c = fitted
+    bad = Calibration.from_dict(c.to_dict())
+    u = bad.diagnostics["distortion_fit"]["uncertainty_view_noise"]
+    u["std"] = [float("nan")] * len(u["std"])
+    add_field_uncertainty(bad, s.train)
+    fu = bad.diagnostics["field_uncertainty"]
+    assert fu["rms_px"] is None and "not finite" in fu["unavailable"]
+    assert summary_line(fu).startswith("field uncertainty: not available (the fit's covariance")
+    assert "not available (the method gives no covariance" in summary_line(None)

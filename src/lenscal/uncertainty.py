@@ -19,6 +19,12 @@ displacement, so that the RMS over a grid of :func:`field_std` predicts the RMS 
 error (the root mean square of ``|A(U_est(q)) - U_true(q)|``) over the same grid and gauge. Pixels
 of the ideal image (scaled like the distorted image, as the field error's). It covers the noise,
 not the model error (a model too poor for the lens, a board that is not flat).
+
+``J`` is analytic: every model's ``undistort(q, jacobians=True)`` gives ``dU/dtheta`` (the closed
+form's derivative, or the implicit function theorem through the Newton inverse), vectorised over
+the points. ``C`` comes from the final fit of the inliers (the corners set aside as outliers are
+not in it): the sandwich with each view's own noise level and the robust loss's weights
+(:mod:`lenscal.methods.refine`); hmldc gives it, the other methods give none (InputError).
 """
 from __future__ import annotations
 
@@ -28,7 +34,8 @@ from .errors import InputError
 from .models import DistortionModel
 
 __all__ = ["GRID", "REGION_GRID", "NOTE", "image_grid", "inside_polygon", "convex_hull", "theta_covariance",
-           "homography_tangent", "gauge_free_jacobian", "field_covariance", "field_std", "field_uncertainty"]
+           "homography_tangent", "gauge_free_jacobian", "field_covariance", "field_std", "field_uncertainty",
+           "unavailable", "summary_line"]
 
 GRID = (33, 25)          # the whole-image grid of the field error
 REGION_GRID = (65, 49)   # the grid whose points inside the training boards' hull make the region
@@ -172,3 +179,23 @@ def field_uncertainty(model: DistortionModel, cov, image_size, *, corners=None) 
             out.update(board_rms_px=float(np.sqrt(np.mean(sb ** 2))), board_max_px=float(np.max(sb)),
                        board_points=int(len(sb)))
     return out
+
+
+def unavailable(reason: str) -> dict:
+    """The ``diagnostics["field_uncertainty"]`` of a fit that gives no prediction: every number
+    None and the ``reason``."""
+    return {"rms_px": None, "max_px": None, "board_rms_px": None, "board_max_px": None, "note": NOTE,
+            "unavailable": str(reason)}
+
+
+def summary_line(fu) -> str:
+    """One line for the CLI summary of ``diagnostics["field_uncertainty"]`` (None: the method
+    gives no covariance)."""
+    if not isinstance(fu, dict):
+        return "field uncertainty: not available (the method gives no covariance of its distortion; hmldc does)"
+    if not isinstance(fu.get("rms_px"), (int, float)):
+        return f"field uncertainty: not available ({fu.get('unavailable', 'no prediction stored')})"
+    board = fu.get("board_rms_px")
+    board = f", RMS {board:.4f} px inside the training boards' hull" if isinstance(board, (int, float)) else ""
+    return (f"field uncertainty (std of each pixel's undistorted position up to a homography; {NOTE}): "
+            f"RMS {fu['rms_px']:.4f} px over the image, max {fu['max_px']:.4f} px{board}")

@@ -7,6 +7,7 @@ from pathlib import Path
 
 from ..evaluation.coverage import coverage_advice, image_coverage
 from ..errors import InputError
+from ..uncertainty import summary_line
 from .common import (add_detect_options, add_fit_options, check_alpha, check_output_dir, detect_from_args, fit_options,
                      selection_lines)
 
@@ -58,6 +59,7 @@ def _cmd_calibrate(args) -> int:
     print(f"{args.method}: {len(obs)} views, {sum(v.count for v in obs.views)} corners; "
           f"fit rms {fit.get('rms_px', float('nan')):.4f} px; centre ({d.centre[0]:.2f}, {d.centre[1]:.2f}); "
           + ", ".join(f"{k}={v:.6g}" for k, v in d.params().items()), file=sys.stderr)
+    print(summary_line(calib.diagnostics.get("field_uncertainty")), file=sys.stderr)
     print(coverage_advice(image_coverage(obs)), file=sys.stderr)
     for w in calib.diagnostics.get("warnings", []):
         print(f"warning: {w}", file=sys.stderr)

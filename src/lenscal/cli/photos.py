@@ -10,6 +10,7 @@ from pathlib import Path
 
 from ..errors import EstimationError, InputError, LenscalError
 from ..evaluation.coverage import coverage_advice, image_coverage
+from ..uncertainty import summary_line
 from .common import OUTPUT_DIR_FILES, check_output_dir, fit_options
 from .images import undistort_files
 
@@ -149,6 +150,7 @@ def run_output_dir(args, obs, failures, calib) -> int:
           f"{m['test_e_d_px']:.4f} px{nce} (training {m['train_e_d_px']:.4f} px)")
     else:
         p(f"held-out error: {cv_why}")
+    p(summary_line(calib.diagnostics.get("field_uncertainty")))
     if conv is not None:
         p("OpenCV export (opencv.yaml): conversion error " + conv.describe())
         p("ROS export (ros.yaml, " + ROS_MODELS[conv_ros.n if conv_ros.n != 4 else 5] + "): conversion error "

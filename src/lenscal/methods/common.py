@@ -12,7 +12,7 @@ from ..calibration import Calibration
 from ..errors import EstimationError, InputError
 from ..estimation.pinhole import apply_homography, calibrate_from_homographies, fit_homographies_dlt
 from ..models import DistortionModel, PolynomialModel, make_model
-from ..uncertainty import field_uncertainty
+from ..uncertainty import field_uncertainty, unavailable
 from .fit import fit_closed_form
 
 __all__ = ["FAMILY_DEFAULTS", "model_config", "model_template", "initial_model", "pinhole_start", "refine",
@@ -148,12 +148,16 @@ def add_field_uncertainty(calib: Calibration, obs) -> Calibration:
     """``calib`` with ``diagnostics["field_uncertainty"]`` (:func:`lenscal.uncertainty.field_uncertainty`):
     the fit's covariance of the distortion propagated to the ideal image up to a homography, over
     the whole image and inside the hull of the corners of ``obs`` (the inliers fitted); its
-    seconds in ``seconds``. Nothing when the diagnostics hold no covariance."""
+    seconds in ``seconds``. When it cannot be computed: every number None and the reason in
+    ``unavailable``."""
     t = time.perf_counter()
     try:
         cov = calib.theta_covariance()
+        if not np.all(np.isfinite(cov)):
+            raise ValueError("the fit's covariance of the distortion is not finite (a degenerate fit)")
         fu = field_uncertainty(calib.distortion, cov, calib.image_size, corners=obs.corners().reshape(-1, 2))
-    except (InputError, np.linalg.LinAlgError, ValueError):
+    except (InputError, np.linalg.LinAlgError, ValueError) as e:
+        calib.diagnostics["field_uncertainty"] = unavailable(e)
         return calib
     fu["seconds"] = time.perf_counter() - t
     calib.diagnostics["field_uncertainty"] = fu

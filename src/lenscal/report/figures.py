@@ -327,6 +327,25 @@ def _fig_map(size, q, val, title, label, shape, cmap="viridis"):
     return fig
 
 
+def _fig_field_std(size, q, std, shape, hull):
+    """The predicted std px of each pixel's undistorted position (up to a homography), with the
+    training boards' hull (None: not drawn)."""
+    fig = _fig_map(size, q, std, "field uncertainty (noise only), px", "px", shape, "magma_r")
+    ax = fig.axes[0]
+    ok = np.isfinite(std)
+    if ok.sum() > 3 and np.nanmax(std) > np.nanmin(std):
+        ny, nx = shape
+        levels = np.unique(np.round(np.quantile(std[ok], [0.25, 0.5, 0.75, 0.9, 0.97]), 4))
+        cs = ax.contour(q[:, 0].reshape(ny, nx), q[:, 1].reshape(ny, nx), np.ma.masked_invalid(std.reshape(ny, nx)),
+                        levels=levels, colors="#1f4e99", linewidths=0.7)
+        ax.clabel(cs, fontsize=7, fmt="%.3g")
+    if hull is not None:
+        hh = np.vstack([hull, hull[:1]])
+        ax.plot(hh[:, 0], hh[:, 1], "-", color="#00a000", lw=1.6, label="training boards' hull")
+        ax.legend(loc="lower right", fontsize=8, framealpha=0.8)
+    return fig
+
+
 def _fig_truth_field(calib, truth, size):
     from ..evaluation import field_error
     nx = 33

@@ -15,8 +15,8 @@ from ..evaluation.coverage import MIN_REGION_FILL, REGION_NAMES, coverage_advice
 from ..observations import Observations
 from .analysis import (_cells, _check_inputs, _corner_effects, _exaggeration, _get, _has_K, _image_paths, _meaning,
                        _metrics, _residuals, _rms, _safe, _stack, _stride, _uncertainty, _view_for_path)
-from .figures import (_TEST_COLOUR, _TRAIN_COLOUR, _fig_corr, _fig_coverage, _fig_distortion, _fig_html,
-                      _fig_image_pair, _fig_map, _fig_residual_views, _fig_residuals_overall, _fig_truth_field,
+from .figures import (_TEST_COLOUR, _TRAIN_COLOUR, _fig_corr, _fig_coverage, _fig_distortion, _fig_field_std,
+                      _fig_html, _fig_image_pair, _fig_map, _fig_residual_views, _fig_residuals_overall, _fig_truth_field,
                       _fig_view_bars)
 from .markup import _esc, _f, _isnum, _note, _ordinal, _table
 
@@ -24,7 +24,7 @@ __all__ = ["make_report", "write_report", "SECTIONS"]
 
 
 SECTIONS = (("summary", "Summary"), ("coverage", "Coverage of the image"), ("residuals", "Residuals"),
-            ("distortion", "Distortion field"), ("model", "Model choice"), ("views", "Per-view errors"),
+            ("distortion", "Distortion field"), ("uncertainty", "Field uncertainty"), ("model", "Model choice"), ("views", "Per-view errors"),
             ("metrics", "Train / test metrics"), ("parameters", "Parameters and uncertainty"),
             ("exports", "Exports"), ("images", "Undistorted images"))
 
@@ -265,6 +265,45 @@ def _section_distortion(c):
     return out + _table(["distortion", "value"], rows)
 
 
+def _section_uncertainty(c):
+    from ..evaluation import image_grid, training_region
+    from ..uncertainty import GRID, NOTE
+    fu = c.diag.get("field_uncertainty")
+    why = "this method gives no covariance of its distortion (hmldc does)"
+    if isinstance(fu, dict) and fu.get("unavailable"):
+        why = str(fu["unavailable"])
+    std = None
+    if isinstance(fu, dict) and _isnum(fu.get("rms_px")):
+        nx = 65
+        ny = max(5, int(round(nx * c.size[1] / c.size[0])))
+        q = image_grid(c.size, nx, ny)
+        try:
+            std = c.calib.field_std(q, gauge=image_grid(c.size, *GRID))
+        except (InputError, ValueError, np.linalg.LinAlgError) as e:
+            why = str(e)
+    if std is None:
+        return _note(f"No prediction of the field uncertainty: {_esc(why)}.")
+    c.facts["field_std_rms"] = fu["rms_px"]
+    try:
+        hull = training_region(c.obs)
+    except InputError:
+        hull = None
+    out = _note("Predicted standard deviation (px) of where each captured pixel lands in the undistorted image, "
+                "up to a homography (any homography of an undistorted image is equally pinhole, so it is removed, "
+                "as in the field error against a truth): the final fit's covariance of the distortion "
+                "(each view's noise level from its residuals; outliers set aside) propagated through the "
+                "model. Its RMS over the image predicts the RMS field error against the truth "
+                "(checked by Monte Carlo on the simulation). <b>It " + _esc(NOTE) + "</b>: a model too simple "
+                "for the lens, a board that is not flat or biased corners add error it does not show.")
+    out += _fig_html(_fig_field_std(c.size, q, std, (ny, nx), hull), "field uncertainty",
+                     "Predicted std of the undistorted position, px (noise only); green: the training boards' hull.")
+    rows = [["RMS over the whole image (33x25 grid)", _f(fu.get("rms_px"), ".3g", "px")],
+            ["largest over the whole image", _f(fu.get("max_px"), ".3g", "px")],
+            ["RMS inside the training boards' hull", _f(fu.get("board_rms_px"), ".3g", "px")],
+            ["largest inside the training boards' hull", _f(fu.get("board_max_px"), ".3g", "px")]]
+    return out + _table(["field uncertainty (noise only)", "value"], rows)
+
+
 def _section_views(c):
     d = c.diag
     fit = d.get("distortion_fit") if isinstance(d.get("distortion_fit"), dict) else {}
@@ -455,6 +494,8 @@ def _section_summary(c):
     if c.truth is not None:
         tiles.append(_tile(_f(c.facts.get("field_rms"), ".3g", "px"), "field error vs truth (RMS)"))
     tiles.append(_tile(_f(c.facts.get("max_distortion"), ".3g", "px"), "largest distortion"))
+    if c.facts.get("field_std_rms") is not None:
+        tiles.append(_tile(_f(c.facts["field_std_rms"], ".3g", "px"), "field uncertainty (RMS, noise only)"))
     tiles.append(_tile(f"{100 * c.facts.get('hull_fraction', 0):.0f}%", "image inside the training hull"))
     if c.facts.get("export_max") is not None:
         tiles.append(_tile(_f(c.facts["export_max"], ".3g", "px"), "OpenCV export max error"))
@@ -517,7 +558,7 @@ def make_report(calib: Calibration, obs: Observations, *, test: Observations | N
                               f"training views (e.g. {unknown[0]!r}): are these the observations it was "
                               "calibrated on?")
     sec = {"coverage": _section_coverage(c), "residuals": _section_residuals(c),
-           "distortion": _section_distortion(c), "views": _section_views(c), "metrics": _section_metrics(c),
+           "distortion": _section_distortion(c), "uncertainty": _section_uncertainty(c), "views": _section_views(c), "metrics": _section_metrics(c),
            "parameters": _section_parameters(c), "exports": _section_exports(c, conversions),
            "model": _section_model(c)}
     if images is not None:
