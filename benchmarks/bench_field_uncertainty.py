@@ -1,42 +1,66 @@
 """Monte Carlo check of the predicted field uncertainty (``diagnostics["field_uncertainty"]``)
-against the measured field error on the paper's simulation.
+against the measured field error on the paper's simulation; ``--real DIR``: the split-half
+cross-check on real corner files.
 
-    OPENBLAS_NUM_THREADS=1 PYTHONPATH=src python3 benchmarks/bench_field_uncertainty.py [--seeds 20]
+    OPENBLAS_NUM_THREADS=1 PYTHONPATH=src python3 benchmarks/bench_field_uncertainty.py [--seeds 20] [--loss cauchy]
+    OPENBLAS_NUM_THREADS=1 PYTHONPATH=src python3 benchmarks/bench_field_uncertainty.py --real ../shared/data
 
-Per lens (hard, soft), noise sigma (0.5, 0.1) and seed: simulate(lens, sigma, rng=seed), calibrate
-with hmldc (the default: model chosen by cross-validation; and the lens's true model forced:
-hard radial 2 + tangential, soft radial 1 without tangential), and compare
+Simulation: per lens (hard, soft), noise sigma (0.5, 0.1) and seed, simulate(lens, sigma, rng=seed),
+calibrate with hmldc (the default: model chosen by cross-validation; and the lens's own model
+forced: hard radial 2 + tangential, soft radial 1 without tangential), and compare
 
 - predicted: ``field_uncertainty["rms_px"]``, the RMS over the 33 x 25 whole-image grid of
   ``Calibration.field_std`` (gauge: the same grid);
 - measured: the field error against the truth over the same grid after the best homography
-  (``evaluation.field_error``: the same grid, the same gauge);
+  (``evaluation.field_error``);
 
 and the same inside the training boards' hull (``board_rms_px`` vs ``field_errors(...)["train_region"]``).
-The prediction is of the root mean square (``E[measured^2] = predicted^2``), so the table gives the
-mean prediction over the RMS of the measured values across seeds (``ratio``, the calibrated
-comparison) and the mean of the per-seed ratios (biased upwards by the spread of the measured
-values: ``E[1/x] > 1/E[x]``). It covers noise only: a model other than the truth adds model error.
+The prediction is a root mean square (``E[measured^2] = predicted^2``), so the table gives the
+mean prediction over the RMS of the measured values (``pooled``) and the per-seed ratio in the
+mean-square sense, ``1 / sqrt(mean((measured / predicted)^2))``; the plain mean of per-seed
+predicted / measured is biased upwards (``E[1/x] > 1/E[x]``: one seed's field error has few
+degrees of freedom) and is shown for reference. It covers noise only: a model other than the
+truth adds model error.
+
+Real data (``--real``): for each ``DIR/*/corners.*.json``, the default calibration on all views
+chooses the model; the views are split into two disjoint halves (alternate views, then random
+splits), each half calibrated with that model forced, and the two fields compared after the best
+homography between them (``field_error(A, B)``) over the whole image and inside the hull of all
+corners. Prediction for that difference: the halves are independent, so its covariance is
+``C_A + C_B`` and its RMS ``sqrt(rms_A^2 + rms_B^2)`` from each half's own ``field_std``. Each half
+has about half the data, so ``rms_A ~ rms_B ~ sqrt(2) rms_full`` and the difference's RMS is about
+``sqrt(2) * sqrt(2) rms_full = 2 rms_full`` (not ``sqrt(2) rms_full``). A ratio well below 1
+(measured above predicted) is error the noise model does not cover: model error that differs
+between the halves, correlated corner errors, a board that is not flat. Control rows first: the
+same procedure on simulated data (hard and soft lens, sigma 0.5), where the noise model holds.
+The whole-image numbers of a circular fisheye include pixels outside the image circle, where
+the model only extrapolates; the hull columns are the meaningful ones there.
 """
 import argparse
 import time
+from pathlib import Path
 
 import numpy as np
 
-from lenscal.evaluation import field_error, field_errors
-from lenscal.evaluation.synthetic import simulate
+from lenscal.evaluation import field_error, field_errors, image_grid, training_region
+from lenscal.evaluation.field import inside_polygon
 from lenscal.methods import calibrate
+from lenscal.evaluation.synthetic import simulate
+from lenscal.observations import Observations, load_observations
+from lenscal.uncertainty import GRID, REGION_GRID
 
 SIZE = (640, 480)
 TRUE_MODEL = {"hard": {"radial": 2}, "soft": {"radial": 1, "tangential": False}}  # the lenses' own configurations
+FAMILY_KEYS = {"polynomial": ("radial", "tangential", "prism"), "rational": ("num", "den", "tangential", "prism"),
+               "fisheye": ("radial", "tangential")}
 
 
-def run(level, sigma, seeds, forced):
+def run(level, sigma, seeds, forced, loss):
     """Rows (predicted, measured, board predicted, board measured, true model chosen) over ``seeds``."""
     rows = []
     for seed in seeds:
         s = simulate(level, sigma, rng=seed)
-        c = calibrate(s.train, method="hmldc", **(TRUE_MODEL[level] if forced else {}))
+        c = calibrate(s.train, method="hmldc", loss=loss, **(TRUE_MODEL[level] if forced else {}))
         fu = c.diagnostics["field_uncertainty"]
         fe = field_error(c.distortion, s.camera.distortion, SIZE)["rms"]
         region = field_errors(c, s, train=s.train)["train_region"]
@@ -48,32 +72,114 @@ def run(level, sigma, seeds, forced):
     return np.array(rows, float)
 
 
-def main():
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--seeds", type=int, default=20)
-    ap.add_argument("--first-seed", type=int, default=0)
-    a = ap.parse_args()
+def simulation(a):
     seeds = range(a.first_seed, a.first_seed + a.seeds)
     t0 = time.process_time()
-    print(f"| lens | sigma px | model | seeds | true model chosen | predicted RMS px (mean) | measured RMS px "
-          f"(RMS over seeds) | ratio | mean of per-seed ratios | board: predicted | board: measured | board ratio |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
+    print(f"loss: {a.loss}")
+    print("| lens | sigma px | model | seeds | own model chosen | predicted RMS px (mean) | measured RMS px "
+          "(RMS over seeds) | ratio, pooled | ratio, per seed (mean square) | mean of per-seed ratios (biased) | "
+          "board: predicted | board: measured | board ratio |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     cost = []
-    for level in ("hard", "soft"):
-        for sigma in (0.5, 0.1):
+    for level in a.levels:
+        for sigma in a.sigmas:
             for forced in (False, True):
-                r = run(level, sigma, seeds, forced)
+                r = run(level, sigma, seeds, forced, a.loss)
                 pred, meas = np.mean(r[:, 0]), np.sqrt(np.mean(r[:, 1] ** 2))
+                per_seed = 1 / np.sqrt(np.mean((r[:, 1] / r[:, 0]) ** 2))
                 bp, bm = np.mean(r[:, 2]), np.sqrt(np.nanmean(r[:, 3] ** 2))
                 cost.append(r[:, 5] / r[:, 6])
-                name = "true (forced)" if forced else "default (chosen)"
+                name = "own (forced)" if forced else "default (chosen)"
                 print(f"| {level} | {sigma} | {name} | {a.first_seed}-{seeds[-1]} | {int(r[:, 4].sum())}/{len(r)} | "
-                      f"{pred:.4f} | {meas:.4f} | {pred / meas:.2f} | {np.mean(r[:, 0] / r[:, 1]):.2f} | "
-                      f"{bp:.4f} | {bm:.4f} | {bp / bm:.2f} |")
+                      f"{pred:.4f} | {meas:.4f} | {pred / meas:.2f} | {per_seed:.2f} | {np.mean(r[:, 0] / r[:, 1]):.2f} | "
+                      f"{bp:.4f} | {bm:.4f} | {bp / bm:.2f} |", flush=True)
     cost = np.concatenate(cost)
     print()
     print(f"field uncertainty: {np.median(cost):.1%} of the calibration time (median; max {np.max(cost):.1%}); "
           f"CPU {time.process_time() - t0:.0f} s in all")
+
+
+def forced_options(calib):
+    """The options forcing the model ``calib`` chose (family and configuration)."""
+    m = calib.distortion
+    return dict(model=m.name, **{k: m.config[k] for k in FAMILY_KEYS[m.name] if k in m.config})
+
+
+def subset(obs, idx):
+    return Observations(obs.image_size, obs.board, [obs.views[i] for i in idx])
+
+
+def split_half(obs, full, opts, idx_a, idx_b, pts):
+    """(predicted RMS, measured RMS) of the difference of the two halves' fields, whole image and
+    inside the hull (``pts``)."""
+    a = calibrate(subset(obs, idx_a), **opts)
+    b = calibrate(subset(obs, idx_b), **opts)
+    grid = image_grid(obs.image_size, *GRID)
+    v = a.field_std(grid) ** 2 + b.field_std(grid) ** 2
+    fe = field_error(a.distortion, b.distortion, obs.image_size)
+    ok = np.isfinite(v) & np.all(np.isfinite(fe["residual"]), 1)  # the pixels both halves undistort
+    pred = np.sqrt(np.mean(v[ok]))
+    meas = np.sqrt(np.mean(np.sum(fe["residual"][ok] ** 2, 1)))
+    pred_b = np.sqrt(np.mean(a.field_std(pts, gauge=pts) ** 2 + b.field_std(pts, gauge=pts) ** 2))
+    meas_b = field_error(a.distortion, b.distortion, obs.image_size, points=pts)["rms"]
+    return pred, meas, pred_b, meas_b
+
+
+def real(data: Path, splits: int, sim_seeds: int):
+    """The ``--real`` table, after ``sim_seeds`` control rows of each simulated lens (the same
+    procedure where the noise model holds: the ratio should be near 1)."""
+    print(f"splits per data set: alternate views + {splits - 1} random; predicted = sqrt(rms_A^2 + rms_B^2) "
+          "(each half's own field_std), measured = RMS over the splits of the halves' field difference after "
+          "the best homography")
+    print("| data set | views | model (all views) | full fit: predicted RMS px | difference: predicted RMS px | "
+          "difference: measured RMS px | ratio | inside hull: predicted | inside hull: measured | hull ratio |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
+    sets = [(f"control: simulate('{lv}', 0.5, rng={k})", lambda lv=lv, k=k: simulate(lv, 0.5, rng=k).train)
+            for lv in ("hard", "soft") for k in range(sim_seeds)]
+    sets += [(f"{f.parent.name}[{f.name[8:-5]}]", lambda f=f: load_observations(f, skip_empty=True))
+             for f in sorted(data.glob("*/corners.*.json"))]
+    for name, load in sets:
+        obs = load()
+        try:
+            full = calibrate(obs)
+            opts = forced_options(full)
+            fu = full.diagnostics["field_uncertainty"]
+            region = image_grid(obs.image_size, *REGION_GRID)
+            pts = region[inside_polygon(region, training_region(obs))]
+            V = len(obs)
+            rng = np.random.default_rng(0)
+            orders = [np.arange(V)] + [rng.permutation(V) for _ in range(splits - 1)]
+            rows = []
+            for o in orders:
+                idx_a, idx_b = (np.sort(o[0::2]), np.sort(o[1::2])) if o is orders[0] else \
+                    (np.sort(o[:V // 2]), np.sort(o[V // 2:]))
+                rows.append(split_half(obs, full, opts, idx_a, idx_b, pts))
+        except Exception as e:  # a half too small to calibrate, a model the halves cannot fit
+            print(f"| {name} | {len(obs)} | - | - | - | - | - | - | - | {type(e).__name__}: {e} |", flush=True)
+            continue
+        r = np.array(rows)
+        p, m = np.mean(r[:, 0]), np.sqrt(np.mean(r[:, 1] ** 2))
+        pb, mb = np.mean(r[:, 2]), np.sqrt(np.mean(r[:, 3] ** 2))
+        label = full.diagnostics.get("model_selection", {}).get("chosen", full.distortion.name)
+        print(f"| {name} | {V} | {label} | {fu['rms_px']:.4f} | {p:.4f} | {m:.4f} | {p / m:.2f} | {pb:.4f} | "
+              f"{mb:.4f} | {pb / mb:.2f} |", flush=True)
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--seeds", type=int, default=20)
+    ap.add_argument("--first-seed", type=int, default=0)
+    ap.add_argument("--levels", nargs="+", default=["hard", "soft"])
+    ap.add_argument("--sigmas", type=float, nargs="+", default=[0.5, 0.1])
+    ap.add_argument("--loss", default="linear", choices=["linear", "huber", "cauchy"])
+    ap.add_argument("--real", type=Path, metavar="DIR", help="the split-half cross-check on real corner files "
+                    "(../shared/data) instead")
+    ap.add_argument("--splits", type=int, default=5, help="with --real: splits per data set")
+    ap.add_argument("--control-seeds", type=int, default=3, help="with --real: simulated control data sets per lens")
+    a = ap.parse_args()
+    if a.real:
+        return real(a.real, a.splits, a.control_seeds)
+    simulation(a)
 
 
 if __name__ == "__main__":
