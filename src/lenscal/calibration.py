@@ -90,9 +90,9 @@ class Calibration:
     def theta_covariance(self) -> np.ndarray:
         """Covariance (P + 2, P + 2) of ``distortion.theta`` from the final fit, the other
         parameters (K and poses, or the homographies) marginalised, the noise from the residuals:
-        ``diagnostics["distortion_fit"]["uncertainty_view_noise"]`` (each view's own noise level,
-        hmldc's full refinement) or else ``["uncertainty"]`` (one pooled noise level). InputError
-        when the diagnostics hold neither (the method gives none)."""
+        ``diagnostics["distortion_fit"]["uncertainty_view_noise"]`` (hmldc's full refinement of the
+        inliers: each view's own noise level, the robust loss's weights) or else ``["uncertainty"]``
+        (one pooled noise level). InputError when the diagnostics hold neither (the method gives none)."""
         fit = self.diagnostics.get("distortion_fit")
         fit = fit if isinstance(fit, dict) else {}
         u = fit.get("uncertainty_view_noise", fit.get("uncertainty"))
@@ -106,7 +106,8 @@ class Calibration:
         up to the best homography over ``gauge`` (distorted px (M, 2); default the 33 x 25 grid of
         the whole image, as the field error's): ``sqrt(trace)`` of its 2x2 covariance, so that the
         RMS over the grid predicts the field error's RMS (:mod:`lenscal.uncertainty`). It covers
-        the noise, not the model error. NaN where the model cannot undistort."""
+        the noise, not the model error (on real data a lower bound). NaN where the model cannot
+        undistort; InputError when the fit holds no covariance (methods other than hmldc)."""
         q = np.asarray(q, float)
         if q.ndim != 2 or q.shape[1] != 2:
             raise InputError(f"`q` must be (N, 2) pixels, got shape {q.shape}")

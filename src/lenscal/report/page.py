@@ -294,7 +294,9 @@ def _section_uncertainty(c):
                 "(each view's noise level from its residuals; outliers set aside) propagated through the "
                 "model. Its RMS over the image predicts the RMS field error against the truth "
                 "(checked by Monte Carlo on the simulation). <b>It " + _esc(NOTE) + "</b>: a model too simple "
-                "for the lens, a board that is not flat or biased corners add error it does not show.")
+                "for the lens, a board that is not flat or biased corners add error it does not show. On real photographs "
+                "two calibrations from disjoint halves of the views differed by 1.2 to 8 times more than it predicts "
+                "(<code>benchmarks/bench_field_uncertainty.py --real</code>): read it as a lower bound.")
     out += _fig_html(_fig_field_std(c.size, q, std, (ny, nx), hull), "field uncertainty",
                      "Predicted std of the undistorted position, px (noise only); green: the training boards' hull.")
     rows = [["RMS over the whole image (33x25 grid)", _f(fu.get("rms_px"), ".3g", "px")],
