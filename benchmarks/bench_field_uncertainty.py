@@ -34,7 +34,9 @@ has about half the data, so ``rms_A ~ rms_B ~ sqrt(2) rms_full`` and the differe
 between the halves, correlated corner errors, a board that is not flat. Control rows first: the
 same procedure on simulated data (hard and soft lens, sigma 0.5), where the noise model holds.
 The whole-image numbers of a circular fisheye include pixels outside the image circle, where
-the model only extrapolates; the hull columns are the meaningful ones there.
+the model only extrapolates; the hull columns are the meaningful ones there. Last column: the
+mean correlation of neighbouring corners' residuals (:func:`neighbour_correlation`), ~0 when the
+noise is independent as the prediction assumes.
 """
 import argparse
 import time
@@ -42,6 +44,7 @@ from pathlib import Path
 
 import numpy as np
 
+from lenscal.estimation.pinhole import project
 from lenscal.evaluation import field_error, field_errors, image_grid, training_region
 from lenscal.evaluation.field import inside_polygon
 from lenscal.methods import calibrate
@@ -125,6 +128,24 @@ def split_half(obs, full, opts, idx_a, idx_b, pts):
     return pred, meas, pred_b, meas_b
 
 
+def neighbour_correlation(calib, obs):
+    """Mean correlation of the residuals (observed minus re-projected, u and v apart) of
+    neighbouring corners along the board's rows: 0 for independent noise (the model the
+    prediction assumes); a systematic error per view (model error, a board that is not flat)
+    makes it positive, and the prediction then too small."""
+    p3, R, C = obs.board.object_points(), obs.board.rows, obs.board.cols
+    out = []
+    for v in obs.views:
+        pose = calib.poses[v.name]
+        d = (calib.distort(project(p3, calib.camera_matrix, np.array(pose["rvec"]), np.array(pose["tvec"])))
+             - v.corners).reshape(R, C, 2)
+        a, b = d[:, :-1].reshape(-1, 2), d[:, 1:].reshape(-1, 2)
+        ok = np.all(np.isfinite(a), 1) & np.all(np.isfinite(b), 1)
+        if ok.sum() > 3:
+            out += [np.corrcoef(a[ok, k], b[ok, k])[0, 1] for k in range(2)]
+    return float(np.nanmean(out)) if out else float("nan")
+
+
 def real(data: Path, splits: int, sim_seeds: int):
     """The ``--real`` table, after ``sim_seeds`` control rows of each simulated lens (the same
     procedure where the noise model holds: the ratio should be near 1)."""
@@ -132,8 +153,9 @@ def real(data: Path, splits: int, sim_seeds: int):
           "(each half's own field_std), measured = RMS over the splits of the halves' field difference after "
           "the best homography")
     print("| data set | views | model (all views) | full fit: predicted RMS px | difference: predicted RMS px | "
-          "difference: measured RMS px | ratio | inside hull: predicted | inside hull: measured | hull ratio |")
-    print("|---|---|---|---|---|---|---|---|---|---|")
+          "difference: measured RMS px | ratio | inside hull: predicted | inside hull: measured | hull ratio | "
+          "neighbour residual correlation |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
     sets = [(f"control: simulate('{lv}', 0.5, rng={k})", lambda lv=lv, k=k: simulate(lv, 0.5, rng=k).train)
             for lv in ("hard", "soft") for k in range(sim_seeds)]
     sets += [(f"{f.parent.name}[{f.name[8:-5]}]", lambda f=f: load_observations(f, skip_empty=True))
@@ -155,14 +177,14 @@ def real(data: Path, splits: int, sim_seeds: int):
                     (np.sort(o[:V // 2]), np.sort(o[V // 2:]))
                 rows.append(split_half(obs, full, opts, idx_a, idx_b, pts))
         except Exception as e:  # a half too small to calibrate, a model the halves cannot fit
-            print(f"| {name} | {len(obs)} | - | - | - | - | - | - | - | {type(e).__name__}: {e} |", flush=True)
+            print(f"| {name} | {len(obs)} | - | - | - | - | - | - | - | - | {type(e).__name__}: {e} |", flush=True)
             continue
         r = np.array(rows)
         p, m = np.mean(r[:, 0]), np.sqrt(np.mean(r[:, 1] ** 2))
         pb, mb = np.mean(r[:, 2]), np.sqrt(np.mean(r[:, 3] ** 2))
         label = full.diagnostics.get("model_selection", {}).get("chosen", full.distortion.name)
         print(f"| {name} | {V} | {label} | {fu['rms_px']:.4f} | {p:.4f} | {m:.4f} | {p / m:.2f} | {pb:.4f} | "
-              f"{mb:.4f} | {pb / mb:.2f} |", flush=True)
+              f"{mb:.4f} | {pb / mb:.2f} | {neighbour_correlation(full, obs):.2f} |", flush=True)
 
 
 def main():
