@@ -116,8 +116,11 @@ def test_shapes_units_and_the_summary(fitted):
     assert fu["max_px"] == pytest.approx(float(std.max()), rel=1e-9)
     assert 0 < fu["board_rms_px"] < fu["rms_px"] < fu["max_px"]  # best known where the boards were
     # px and linear in the noise: a covariance four times larger doubles every std
-    cov = c.theta_covariance()
+    cov = c.theta_covariances()
+    assert cov.shape == (2, 6, 6)  # independent per-view noise, views as clusters
     assert np.allclose(field_std(c.distortion, 4 * cov, grid, gauge=grid), 2 * std)
+    one = [field_std(c.distortion, C, grid, gauge=grid) for C in cov]
+    assert np.array_equal(std, np.fmax(*one))  # the larger of the two, per pixel
     # the JSON round trip keeps it exactly
     c2 = Calibration.from_dict(c.to_dict())
     assert np.array_equal(c2.field_std(grid), std)
@@ -136,14 +139,15 @@ def test_the_covariance_is_on_the_final_model_scale(fitted):
     m = c.distortion
     fit_scale = c.diagnostics["distortion_fit"]["scale_during_fit"]
     other = m.rescaled(fit_scale)
-    u = dict(c.diagnostics["distortion_fit"]["uncertainty_view_noise"])
     f = fit_scale / m.scale[0]
-    u["std"] = [sd * (f ** (2 * int(n[1:])) if n[0] == "k" else f if n[0] == "p" else 1.0)
-                for sd, n in zip(u["std"], u["names"])]
     grid = image_grid(SIZE, *GRID)
-    a = field_std(m, c.theta_covariance(), grid, gauge=grid)
-    b = field_std(other, theta_covariance(other, u), grid, gauge=grid)
-    assert np.allclose(a, b, rtol=1e-6)
+    for k, cov in zip(("uncertainty_view_noise", "uncertainty_view_cluster"), c.theta_covariances()):
+        u = dict(c.diagnostics["distortion_fit"][k])
+        u["std"] = [sd * (f ** (2 * int(n[1:])) if n[0] == "k" else f if n[0] == "p" else 1.0)
+                    for sd, n in zip(u["std"], u["names"])]
+        a = field_std(m, cov, grid, gauge=grid)
+        b = field_std(other, theta_covariance(other, u), grid, gauge=grid)
+        assert np.allclose(a, b, rtol=1e-6), k
 
 
 def test_without_a_covariance_there_is_no_field_uncertainty():
@@ -199,8 +203,9 @@ def test_a_degenerate_covariance_is_reported_not_a_number(fitted, monkeypatch):
     from lenscal.uncertainty import summary_line
     s, c = fitted
     bad = Calibration.from_dict(c.to_dict())
-    u = bad.diagnostics["distortion_fit"]["uncertainty_view_noise"]
-    u["std"] = [float("nan")] * len(u["std"])
+    for k in ("uncertainty_view_noise", "uncertainty_view_cluster"):
+        u = bad.diagnostics["distortion_fit"][k]
+        u["std"] = [float("nan")] * len(u["std"])
     add_field_uncertainty(bad, s.train)
     fu = bad.diagnostics["field_uncertainty"]
     assert fu["rms_px"] is None and "not finite" in fu["unavailable"]

@@ -101,18 +101,29 @@ class Calibration:
                              f"distortion (diagnostics.distortion_fit.uncertainty); hmldc gives one")
         return theta_covariance(self.distortion, u)
 
+    def theta_covariances(self) -> np.ndarray:
+        """(K, P + 2, P + 2): :meth:`theta_covariance` and, when the fit gives it, the covariance with
+        the views as clusters (``distortion_fit["uncertainty_view_cluster"]``: a view's corner errors
+        may be correlated); :meth:`field_std` takes the larger per pixel."""
+        out = [self.theta_covariance()]
+        u = self.diagnostics.get("distortion_fit", {}).get("uncertainty_view_cluster")
+        if isinstance(u, dict):
+            out.append(theta_covariance(self.distortion, u))
+        return np.stack(out)
+
     def field_std(self, q, *, gauge=None):
         """Standard deviation (N,) px of the ideal position of each distorted pixel ``q`` (N, 2),
         up to the best homography over ``gauge`` (distorted px (M, 2); default the 33 x 25 grid of
-        the whole image, as the field error's): ``sqrt(trace)`` of its 2x2 covariance, so that the
-        RMS over the grid predicts the field error's RMS (:mod:`lenscal.uncertainty`). It covers
+        the whole image, as the field error's): ``sqrt(trace)`` of its 2x2 covariance (the larger of
+        :meth:`theta_covariances`'), so that the RMS over the grid predicts the field error's RMS
+        (:mod:`lenscal.uncertainty`). It covers
         the noise, not the model error (on real data a lower bound). NaN where the model cannot
         undistort; InputError when the fit holds no covariance (methods other than hmldc)."""
         q = np.asarray(q, float)
         if q.ndim != 2 or q.shape[1] != 2:
             raise InputError(f"`q` must be (N, 2) pixels, got shape {q.shape}")
         g = image_grid(self.image_size, *GRID) if gauge is None else gauge
-        return field_std(self.distortion, self.theta_covariance(), q, gauge=g)
+        return field_std(self.distortion, self.theta_covariances(), q, gauge=g)
 
     @property
     def K(self):

@@ -20,6 +20,12 @@ error (the root mean square of ``|A(U_est(q)) - U_true(q)|``) over the same grid
 of the ideal image (scaled like the distorted image, as the field error's). It covers the noise,
 not the model error (a model too poor for the lens, a board that is not flat).
 
+Two covariances of the same final fit, the larger per pixel: each view's corners with independent
+noise of that view's level, and the views as clusters (a view's corner errors may be correlated:
+on real data the residuals of neighbouring corners correlate by 0.1-0.8, and the independent
+prediction is then 2-8x too small; the clustered one needs many views, its rank is at most their
+number, so with few it is too small in some directions: hence the larger of the two).
+
 ``J`` is analytic: every model's ``undistort(q, jacobians=True)`` gives ``dU/dtheta`` (the closed
 form's derivative, or the implicit function theorem through the Newton inverse), vectorised over
 the points. ``C`` comes from the final fit of the inliers (the corners set aside as outliers are
@@ -142,12 +148,16 @@ def gauge_free_jacobian(model: DistortionModel, q, gauge) -> np.ndarray:
 
 def field_covariance(model: DistortionModel, cov, q, *, gauge) -> np.ndarray:
     """(N, 2, 2) covariance px^2 of the ideal point of each pixel ``q`` (N, 2), up to the best
-    homography over ``gauge``; ``cov`` (P + 2, P + 2) the covariance of ``model.theta``."""
+    homography over ``gauge``; ``cov`` (P + 2, P + 2) the covariance of ``model.theta``, or a
+    stack (K, P + 2, P + 2) of alternatives: per pixel the one of the largest trace."""
     Jt = gauge_free_jacobian(model, q, gauge)
     cov = np.asarray(cov, float)
-    if cov.shape != (Jt.shape[2],) * 2:
-        raise InputError(f"`cov` must be {Jt.shape[2]}x{Jt.shape[2]} (the model's theta), got {cov.shape}")
-    return Jt @ cov @ Jt.transpose(0, 2, 1)
+    P = Jt.shape[2]
+    if cov.shape[-2:] != (P, P) or cov.ndim not in (2, 3):
+        raise InputError(f"`cov` must be {P}x{P} (the model's theta) or a stack of them, got {cov.shape}")
+    C = np.einsum("nip,kpq,njq->knij", Jt, cov.reshape(-1, P, P), Jt)
+    pick = np.argmax(np.nan_to_num(C[:, :, 0, 0] + C[:, :, 1, 1], nan=-1.0), axis=0)
+    return C[pick, np.arange(len(Jt))]
 
 
 def field_std(model: DistortionModel, cov, q, *, gauge) -> np.ndarray:

@@ -135,7 +135,9 @@ def finish(obs, model, K, rvecs, tvecs, method, options, diagnostics, t0) -> Cal
         for u in (diagnostics.get("distortion_fit", {}).get("uncertainty"),
                   diagnostics.get("refine", {}).get("uncertainty"),
                   diagnostics.get("distortion_fit", {}).get("uncertainty_view_noise"),
-                  diagnostics.get("refine", {}).get("uncertainty_view_noise")):
+                  diagnostics.get("refine", {}).get("uncertainty_view_noise"),
+                  diagnostics.get("distortion_fit", {}).get("uncertainty_view_cluster"),
+                  diagnostics.get("refine", {}).get("uncertainty_view_cluster")):
             if u is not None:
                 _rescale_uncertainty(u, old, model)
     poses = {v.name: {"rvec": rvecs[j].tolist(), "tvec": tvecs[j].tolist()} for j, v in enumerate(obs.views)}
@@ -152,7 +154,7 @@ def add_field_uncertainty(calib: Calibration, obs) -> Calibration:
     ``unavailable``."""
     t = time.perf_counter()
     try:
-        cov = calib.theta_covariance()
+        cov = calib.theta_covariances()
         if not np.all(np.isfinite(cov)):
             raise ValueError("the fit's covariance of the distortion is not finite (a degenerate fit)")
         fu = field_uncertainty(calib.distortion, cov, calib.image_size, corners=obs.corners().reshape(-1, 2))
@@ -179,6 +181,8 @@ def record_refinement(diagnostics, rf, obs, fix_centre):
                    uncertainty=_marginal(d["uncertainty"], rf.model.theta_names))
         if "uncertainty_view_noise" in d:
             fit["uncertainty_view_noise"] = _marginal(d["uncertainty_view_noise"], rf.model.theta_names)
+        if "uncertainty_view_cluster" in d:
+            fit["uncertainty_view_cluster"] = _marginal(d["uncertainty_view_cluster"], rf.model.theta_names)
         if not d["success"]:
             warnings.append(f"distortion fit did not converge: {d['message']}")
     # a view fitting far worse than the rest (RMS over 4x the median view's and over 0.5 px; the

@@ -366,8 +366,8 @@ def refine_full(q_views, p_board, model: DistortionModel, K, rvecs, tvecs, *, im
     names = ["fx", "fy", "cx", "cy"] + [model.theta_names[i] for i in free]
     diag["uncertainty"] = theta_uncertainty(S, names, sigma2)
     residual = residual_exact if exact else residual_first_order
-    diag["uncertainty_view_noise"] = _view_noise_uncertainty(residual, res, T, names, starts, counts, dof,
-                                                             loss, f_scale)
+    diag["uncertainty_view_noise"], diag["uncertainty_view_cluster"] = _view_noise_uncertainty(
+        residual, res, T, names, starts, counts, dof, loss, f_scale)
     return FullRefinement(model.with_theta(theta), Kx, poses[:, :3].copy(), poses[:, 3:].copy(), diag)
 
 
@@ -381,7 +381,9 @@ def _view_noise_uncertainty(residual, res, T, names, starts, counts, dof, loss="
     internal parameters -> theta (``T``). The noise grows with the board's tilt (the simulation's
     doubles at 70 degrees): one pooled sigma under-predicts the spread of the distortion, which the
     steep views determine most. Same keys as :func:`lenscal.methods.fit.theta_uncertainty`,
-    ``sigma_px`` per view."""
+    ``sigma_px`` per view. Also returned: the same with the views as clusters (meat
+    ``V/(V-1) sum_j g_j g_j^T``, ``g_j = J^T W_j r`` the score of view j's residuals), which holds
+    when a view's corner errors are correlated (real data) but needs many views (rank <= V)."""
     r, jac = residual(res.x, True)
     M = 2 * int(np.sum(counts))
     if loss == "linear":
@@ -409,8 +411,23 @@ def _view_noise_uncertainty(residual, res, T, names, starts, counts, dof, loss="
     C = T @ (X.T @ meat @ X) @ T.T
     std = np.sqrt(np.clip(np.diag(C), 0, None))
     d = np.where(std > 0, std, 1)
-    return {"names": list(names), "std": std.tolist(), "correlation": (C / np.outer(d, d)).tolist(),
-            "sigma_px": np.sqrt(s2).tolist(), "noise": "per view (sandwich)", "loss": loss}
+    out = {"names": list(names), "std": std.tolist(), "correlation": (C / np.outer(d, d)).tolist(),
+           "sigma_px": np.sqrt(s2).tolist(), "noise": "per view (sandwich)", "loss": loss}
+    # views as clusters: the score of each view's residuals summed before squaring, so that any
+    # correlation of a view's corner errors (real data: 0.1-0.8 between neighbours) counts
+    meat_c = jac.normal(r, np.concatenate([np.zeros(M), np.full(len(r) - M, sigma2) * w[M:] ** 2]))[0]
+    for j in range(len(counts)):
+        wj = np.zeros(len(r))
+        wj[starts[j]:starts[j + 1]] = w[starts[j]:starts[j + 1]]
+        g = jac.normal(r, wj)[1]
+        meat_c += np.outer(g, g)
+    meat_c *= len(counts) / max(len(counts) - 1, 1)
+    Cc = T @ (X.T @ meat_c @ X) @ T.T
+    sc = np.sqrt(np.clip(np.diag(Cc), 0, None))
+    dc = np.where(sc > 0, sc, 1)
+    clustered = {"names": list(names), "std": sc.tolist(), "correlation": (Cc / np.outer(dc, dc)).tolist(),
+                 "noise": "views as clusters (sandwich)", "loss": loss}
+    return out, clustered
 
 
 @dataclass(frozen=True)
