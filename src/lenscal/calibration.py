@@ -114,11 +114,12 @@ class Calibration:
     def field_std(self, q, *, gauge=None):
         """Standard deviation (N,) px of the ideal position of each distorted pixel ``q`` (N, 2),
         up to the best homography over ``gauge`` (distorted px (M, 2); default the 33 x 25 grid of
-        the whole image, as the field error's): ``sqrt(trace)`` of its 2x2 covariance (the larger of
-        :meth:`theta_covariances`'), so that the RMS over the grid predicts the field error's RMS
-        (:mod:`lenscal.uncertainty`). It covers
-        the noise, not the model error (on real data a lower bound). NaN where the model cannot
-        undistort; InputError when the fit holds no covariance (methods other than hmldc)."""
+        the whole image, as the field error's): ``sqrt(trace)`` of its 2x2 covariance, the larger
+        of :meth:`theta_covariances`', so that the RMS over the grid predicts the field error's RMS
+        (:mod:`lenscal.uncertainty`). It covers the noise, not the model error (on real data a lower
+        bound: split halves of the views differ by up to 2x the prediction inside the boards' hull).
+        NaN where the model cannot undistort; InputError when the fit holds no covariance (methods
+        other than hmldc)."""
         q = np.asarray(q, float)
         if q.ndim != 2 or q.shape[1] != 2:
             raise InputError(f"`q` must be (N, 2) pixels, got shape {q.shape}")

@@ -291,12 +291,14 @@ def _section_uncertainty(c):
     out = _note("Predicted standard deviation (px) of where each captured pixel lands in the undistorted image, "
                 "up to a homography (any homography of an undistorted image is equally pinhole, so it is removed, "
                 "as in the field error against a truth): the final fit's covariance of the distortion "
-                "(each view's noise level from its residuals; outliers set aside) propagated through the "
+                "(noise from the residuals; outliers set aside) propagated through the "
                 "model. Its RMS over the image predicts the RMS field error against the truth "
                 "(checked by Monte Carlo on the simulation). <b>It " + _esc(NOTE) + "</b>: a model too simple "
-                "for the lens, a board that is not flat or biased corners add error it does not show. On real photographs "
-                "two calibrations from disjoint halves of the views differed by 1.2 to 8 times more than it predicts "
-                "(<code>benchmarks/bench_field_uncertainty.py --real</code>): read it as a lower bound.")
+                "for the lens, a board that is not flat or biased corners add error it does not show (a view's correlated "
+                "corner errors it does count: the larger of an independent-noise and a per-view-clustered "
+                "prediction). On real photographs two calibrations from disjoint halves of the views differed by up "
+                "to 2&times; what it predicts inside the boards' hull (<code>benchmarks/bench_field_uncertainty.py "
+                "--real</code>): read it as a lower bound.")
     out += _fig_html(_fig_field_std(c.size, q, std, (ny, nx), hull), "field uncertainty",
                      "Predicted std of the undistorted position, px (noise only); green: the training boards' hull.")
     rows = [["RMS over the whole image (33x25 grid)", _f(fu.get("rms_px"), ".3g", "px")],
