@@ -211,3 +211,37 @@ def test_a_degenerate_covariance_is_reported_not_a_number(fitted, monkeypatch):
     assert fu["rms_px"] is None and "not finite" in fu["unavailable"]
     assert summary_line(fu).startswith("field uncertainty: not available (the fit's covariance")
     assert "not available (the method gives no covariance" in summary_line(None)
+
+
+def _bent(sim0, amp, white, seed):
+    """The simulation's corners plus, per view, a random quadratic bend over the board (``amp`` px:
+    errors correlated within the view, which no pose absorbs) and white noise (``white`` px)."""
+    from lenscal.observations import Observations, View
+    b = sim0.train.board
+    s, t = (g.ravel() for g in np.meshgrid(np.linspace(-1, 1, b.cols), np.linspace(-1, 1, b.rows)))
+    rng = np.random.default_rng(seed)
+    views = []
+    for v in sim0.train.views:
+        a = rng.normal(0, amp, (2, 3))
+        d = np.column_stack([a[k, 0] * s * s + a[k, 1] * t * t + a[k, 2] * s * t for k in range(2)])
+        views.append(View(v.name, v.corners + d + rng.normal(0, white, v.corners.shape)))
+    return Observations(sim0.train.image_size, b, views)
+
+
+def test_errors_correlated_within_a_view_are_counted():
+    """Real residuals of neighbouring corners correlate (0.1-0.8): the covariance with the views as
+    clusters must see it, the independent-noise one cannot. White noise: the two agree; a bend per
+    view (0.5 px): the clustered prediction is many times larger and near the measured field error,
+    and field_std takes it."""
+    sim0 = simulate("hard", 0.0, rng=3, n_train=10, n_test=0)
+    grid = image_grid(SIZE, *GRID)
+    for amp, white in ((0.0, 0.3), (0.5, 0.1)):
+        c = calibrate(_bent(sim0, amp, white, 0), method="hmldc", radial=2)
+        indep, clustered = [np.sqrt(np.mean(field_std(c.distortion, C, grid, gauge=grid) ** 2))
+                            for C in c.theta_covariances()]
+        measured = field_error(c.distortion, sim0.camera.distortion, SIZE)["rms"]
+        if amp == 0:
+            assert 0.7 < clustered / indep < 1.4
+        else:
+            assert clustered > 4 * indep
+            assert 0.5 < c.diagnostics["field_uncertainty"]["rms_px"] / measured < 2, (indep, clustered, measured)
