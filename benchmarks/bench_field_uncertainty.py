@@ -79,7 +79,7 @@ def simulation(a):
     seeds = range(a.first_seed, a.first_seed + a.seeds)
     t0 = time.process_time()
     print(f"loss: {a.loss}")
-    print("| lens | sigma px | model | seeds | own model chosen | predicted RMS px (mean) | measured RMS px "
+    print("| lens | sigma px | model | seeds | own model exactly chosen | predicted RMS px (mean) | measured RMS px "
           "(RMS over seeds) | ratio, pooled | ratio, per seed (mean square) | mean of per-seed ratios (biased) | "
           "board: predicted | board: measured | board ratio |")
     print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
