@@ -11,7 +11,7 @@ import numpy as np
 
 from .errors import InputError
 
-__all__ = ["Board", "cross_ratio_1d"]
+__all__ = ["Board", "CharucoBoard", "cross_ratio_1d"]
 
 
 def cross_ratio_1d(t):
@@ -180,3 +180,111 @@ class Board:
     def __repr__(self):
         kind = f"spacing={self.spacing:g} {self.unit}" if self.x is None else f"rectilinear, {self.unit}"
         return f"Board({self.cols}x{self.rows} corners, {kind})"
+
+
+# ---------------------------------------------------------------------------------------- ChArUco
+def _aruco_dictionary_names() -> list[str]:
+    import cv2
+    return sorted(n for n in dir(cv2.aruco) if n.startswith("DICT_") and isinstance(getattr(cv2.aruco, n), int))
+
+
+@dataclass(frozen=True, eq=False)
+class CharucoBoard:
+    """A ChArUco board: a chessboard of ``cols x rows`` *squares* (as OpenCV's CharucoBoard takes
+    it) of side ``spacing``, with an ArUco marker of side ``marker`` from ``dictionary`` (e.g.
+    ``"DICT_5X5_100"``) in every white square. ``legacy``: the layout of OpenCV < 4.6 (and calib.io)
+    for boards with an even number of rows.
+
+    Its corners are the ``(cols-1) x (rows-1)`` inner corners, as a lenscal :class:`Board`
+    (:attr:`board`): board point ``r*(cols-1) + c`` at ``(c*spacing, r*spacing, 0)`` is OpenCV's
+    ChArUco corner id ``r*(cols-1) + c`` (OpenCV's origin is the board's outer corner, one square up
+    and to the left: its corner ``k`` is at ``((c+1)*spacing, (r+1)*spacing)``)."""
+
+    cols: int
+    rows: int
+    spacing: float = 1.0
+    marker: float = 0.75
+    dictionary: str = "DICT_5X5_100"
+    unit: str = "square"
+    legacy: bool = False
+
+    def __post_init__(self):
+        for name in ("cols", "rows"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 3:
+                raise InputError(f"ChArUco board `{name}` (squares) must be an integer >= 3, got {v!r}")
+            object.__setattr__(self, name, int(v))
+        for name in ("spacing", "marker"):
+            v = getattr(self, name)
+            if isinstance(v, (bool, np.bool_)) or not isinstance(v, (int, float, np.integer, np.floating)) \
+                    or not np.isfinite(v) or v <= 0:
+                raise InputError(f"ChArUco board `{name}` must be a positive number, got {v!r}")
+            object.__setattr__(self, name, float(v))
+        if self.marker >= self.spacing:
+            raise InputError(f"ChArUco marker size ({self.marker:g}) must be smaller than the square size "
+                             f"(spacing {self.spacing:g})")
+        names = _aruco_dictionary_names()
+        if not isinstance(self.dictionary, str) or self.dictionary.upper() not in names:
+            raise InputError(f"unknown ArUco dictionary {self.dictionary!r}; expected one of "
+                             f"{', '.join(names)}")
+        object.__setattr__(self, "dictionary", self.dictionary.upper())
+        n_markers = (self.cols * self.rows) // 2
+        have = self.cv_dictionary().bytesList.shape[0]
+        if have < n_markers:
+            raise InputError(f"a {self.cols}x{self.rows} ChArUco board needs {n_markers} markers; "
+                             f"{self.dictionary} has {have}")
+        if not isinstance(self.unit, str) or not self.unit:
+            raise InputError(f"board `unit` must be a non-empty string, got {self.unit!r}")
+        object.__setattr__(self, "legacy", bool(self.legacy))
+
+    @property
+    def board(self) -> Board:
+        """The inner corners as a lenscal board: ``(rows-1) x (cols-1)`` corners."""
+        return Board(rows=self.rows - 1, cols=self.cols - 1, spacing=self.spacing, unit=self.unit)
+
+    def cv_dictionary(self):
+        import cv2
+        return cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, self.dictionary))
+
+    def cv_board(self):
+        """OpenCV's ``cv2.aruco.CharucoBoard`` of this board."""
+        import cv2
+        b = cv2.aruco.CharucoBoard((self.cols, self.rows), self.spacing, self.marker, self.cv_dictionary())
+        if self.legacy:
+            b.setLegacyPattern(True)
+        return b
+
+    def markers(self) -> tuple[np.ndarray, np.ndarray]:
+        """``(ids (M,), corners (M, 4, 2))``: each marker's id and its four corners (OpenCV's order,
+        clockwise from its top-left) in lenscal's board frame, in squares (corner (c, r) of the
+        board is at (c, r))."""
+        b = self.cv_board()
+        ids = np.asarray(b.getIds(), int).ravel()
+        pts = np.asarray(b.getObjPoints(), float)[..., :2] / self.spacing - 1.0
+        return ids, pts
+
+    def black_towards_plus(self) -> np.ndarray:
+        """(rows-1, cols-1) bool: the square on the (+x, +y) side of each inner corner is black
+        (without a marker); the squares of a corner alternate around it."""
+        _, pts = self.markers()
+        white = np.zeros((self.rows, self.cols), bool)
+        centre = pts.mean(axis=1) + 1.0  # squares in OpenCV's indices
+        white[np.floor(centre[:, 1]).astype(int), np.floor(centre[:, 0]).astype(int)] = True
+        return ~white[1:, 1:]
+
+    def texture(self, px_per_square: int = 64, margin_squares: float = 1.0) -> np.ndarray:
+        """The board image (uint8, white margin of ``margin_squares`` squares) from OpenCV's
+        ``generateImage``: square ``(i, j)`` (OpenCV's indices) covers pixels
+        ``[m + i*P, m + (i+1)*P)``, ``m = round(margin_squares * P)``."""
+        P = int(px_per_square)
+        m = int(round(margin_squares * P))
+        return self.cv_board().generateImage((self.cols * P + 2 * m, self.rows * P + 2 * m), marginSize=m,
+                                             borderBits=1)
+
+    def to_dict(self) -> dict:
+        return {"type": "charuco", "cols": self.cols, "rows": self.rows, "spacing": self.spacing,
+                "marker": self.marker, "dictionary": self.dictionary, "unit": self.unit, "legacy": self.legacy}
+
+    def __repr__(self):
+        return (f"CharucoBoard({self.cols}x{self.rows} squares, spacing={self.spacing:g}, marker={self.marker:g} "
+                f"{self.unit}, {self.dictionary}{', legacy' if self.legacy else ''})")
