@@ -3,6 +3,8 @@ markers around it, refined by lenscal's point-symmetry method and checked agains
 its neighbours and the colours of the board (see ``docs/detection.md``, "ChArUco boards").
 
 A wrong corner is worse than a missing one: a corner is reported only when every check passes.
+Pixels: (0, 0) is the centre of the top-left pixel, as OpenCV's aruco marker corners.
+Board frame: squares, lenscal's inner corner (c, r) at (c, r) (:class:`lenscal.board.CharucoBoard`).
 """
 from __future__ import annotations
 
@@ -16,130 +18,219 @@ from ..board import CharucoBoard
 from ..errors import InputError
 from .corners import DetectionResult
 from .saddles import _as_float_gray, _as_u8
-from .subpixel import _drop_outliers, _lattice_scale, _local_maps, _Refiner
+from .subpixel import _lattice_scale, _local_maps, _Refiner
 
-__all__ = ["detect_charuco", "opencv_charuco"]
+__all__ = ["detect_charuco", "opencv_charuco", "MIN_CORNERS"]
 
 NEIGHBOUR_SQUARES = 2.3   # markers this close (board distance, squares) support a marker or a corner
 MARKER_AGREE = 0.5        # a marker's centre agrees with its neighbours' prediction within this (squares)
 MAX_MOVE = 0.15           # refinement may move a corner this far from its prediction (squares)
-LOO_THRESHOLD = 0.25      # leave-one-out disagreement with the neighbouring corners (lattice steps)
+NEIGHBOUR_AGREE = 0.2     # a corner agrees with the homography of its refined neighbours (lattice steps)
+MIN_CORNERS = 6           # a view with fewer corners is not ``found``
 
 
-def _detector(cboard):
+def _homographies(src, dst, w):
+    """Batched normalised DLT: homographies H (N, 3, 3) mapping ``src`` (N, M, 2) to ``dst``
+    (N, M, 2), least squares with weights ``w`` (N, M) (0 = unused point). NaN where fewer than 4
+    points have weight (the caller ensures no 3 of 4 are collinear)."""
+    src = np.nan_to_num(np.asarray(src, float))
+    dst = np.nan_to_num(np.asarray(dst, float))
+    w = np.asarray(w, float)
+    sw = np.maximum(w.sum(1), 1e-300)
+    out = np.full((len(w), 3, 3), np.nan)
+    ok = (w > 0).sum(1) >= 4
+    if not ok.any():
+        return out
+    src, dst, w, sw = src[ok], dst[ok], w[ok], sw[ok]
+
+    def norm(p):
+        m = np.einsum("nm,nmk->nk", w, p) / sw[:, None]
+        d = p - m[:, None]
+        s = np.sqrt(2.0 / np.maximum(np.einsum("nm,nmk->n", w, d * d) / sw, 1e-300))
+        return d * s[:, None, None], m, s
+    xs, ms, ss = norm(src)
+    xd, md, sd = norm(dst)
+    x, y = xs[..., 0], xs[..., 1]
+    u, v = xd[..., 0], xd[..., 1]
+    z, o = np.zeros_like(x), np.ones_like(x)
+    r1 = np.stack([x, y, o, z, z, z, -u * x, -u * y, -u], -1)
+    r2 = np.stack([z, z, z, x, y, o, -v * x, -v * y, -v], -1)
+    R = np.concatenate([r1, r2], 1)  # (N, 2M, 9)
+    M = np.matmul(R.transpose(0, 2, 1) * np.concatenate([w, w], 1)[:, None, :], R)
+    # h33 = 1 (normalised: the points' centroids correspond, so h33 is far from 0)
+    M8 = M[:, :8, :8] + np.eye(8) * (1e-12 * np.trace(M, axis1=1, axis2=2))[:, None, None]
+    h = np.concatenate([np.linalg.solve(M8, -M[:, :8, 8:])[..., 0], np.ones((len(M), 1))], 1).reshape(-1, 3, 3)
+    Ts = np.zeros_like(h)
+    Ts[:, 0, 0] = Ts[:, 1, 1] = ss
+    Ts[:, :2, 2] = -ss[:, None] * ms
+    Ts[:, 2, 2] = 1
+    Ti = np.zeros_like(h)
+    Ti[:, 0, 0] = Ti[:, 1, 1] = 1 / sd
+    Ti[:, :2, 2] = md
+    Ti[:, 2, 2] = 1
+    out[ok] = Ti @ h @ Ts
+    return out
+
+
+def _maps(H, p):
+    """Image of board points ``p`` (N, 2) under homographies H (N, 3, 3), and the local maps there:
+    ``x(p + d) ~ x + A d + Q (dx^2, dx dy, dy^2)``, A (N, 2, 2), Q (N, 2, 3)."""
+    ph = np.concatenate([p, np.ones((len(p), 1))], 1)
+    hp = np.einsum("nij,nj->ni", H, ph)
+    c = hp[:, 2:3]
+    x = hp[:, :2] / c
+    A = (H[:, :2, :2] - x[:, :, None] * H[:, None, 2, :2]) / c[:, :, None]  # A[n, k, i] = dx_k/dp_i
+    h3 = H[:, 2, :2]
+    # d2x_k / dp_i dp_j = -(h3_j A_ki + h3_i A_kj) / c
+    dxx = -2 * h3[:, None, 0] * A[:, :, 0] / c
+    dyy = -2 * h3[:, None, 1] * A[:, :, 1] / c
+    dxy = -(h3[:, None, 1] * A[:, :, 0] + h3[:, None, 0] * A[:, :, 1]) / c
+    return x, A, np.stack([dxx / 2, dxy, dyy / 2], -1)
+
+
+def _markers(u8, cboard, ids_all):
+    """Decoded markers of the board: ``{id: (4, 2) image corners}`` (OpenCV's ArucoDetector with
+    sub-pixel corners, then refineDetectedMarkers; ids not on the board and ids decoded twice are
+    dropped)."""
     params = cv2.aruco.DetectorParameters()
     params.cornerRefinementMethod = cv2.aruco.CORNER_REFINE_SUBPIX
-    return cv2.aruco.ArucoDetector(cboard.cv_dictionary(), params)
-
-
-def _markers(u8, cboard):
-    """Decoded markers of the board: ``{id: (4, 2) image corners}`` (ids not on the board and
-    ids decoded twice are dropped)."""
-    det = _detector(cboard)
+    det = cv2.aruco.ArucoDetector(cboard.cv_dictionary(), params)
     corners, ids, rejected = det.detectMarkers(u8)
-    if ids is not None and len(ids):
+    if ids is not None and len(ids) and len(rejected):
         try:
             corners, ids, _, _ = det.refineDetectedMarkers(u8, cboard.cv_board(), corners, ids, rejected)
         except cv2.error:
             pass
-    out = {}
     if ids is None:
-        return out
-    board_ids = set(cboard.markers()[0].tolist())
+        return {}
+    board_ids = set(ids_all.tolist())
     seen = {}
     for c, i in zip(corners, np.asarray(ids).ravel()):
         seen.setdefault(int(i), []).append(np.asarray(c, float).reshape(4, 2))
-    for i, cs in seen.items():
-        if i in board_ids and len(cs) == 1:
-            out[i] = cs[0]
-    return out
+    return {i: cs[0] for i, cs in seen.items() if i in board_ids and len(cs) == 1}
 
 
-def _homography(src, dst):
-    """Board (squares) -> image homography of point pairs (least squares, no RANSAC), or None."""
-    if len(src) < 4:
-        return None
-    H, _ = cv2.findHomography(np.asarray(src, np.float64), np.asarray(dst, np.float64), 0)
-    return H
-
-
-def _apply(H, p):
-    p = np.atleast_2d(p)
-    q = p @ H[:, :2].T + H[:, 2]
-    return q[:, :2] / q[:, 2:3]
-
-
-def _consistent_markers(found, ids_all, board_pts):
-    """The markers confirmed by their neighbours (decoded markers within ``NEIGHBOUR_SQUARES``):
-    a homography of the neighbours' corners (all of them, or all but one, whichever agrees best)
-    predicts the marker's centre within ``MARKER_AGREE`` squares (of the marker's own size in
-    the image). Markers lie >= 1.4 squares apart, so a marker decoded with a wrong id is off by
-    at least that much; a marker without a decoded neighbour is not confirmed."""
-    ids = sorted(found)
-    if len(ids) < 2:
+def _confirmed_markers(found, pos_of):
+    """The ids of the markers confirmed by their neighbours (decoded markers within
+    ``NEIGHBOUR_SQUARES``): the homography of the neighbours' corners (all of them, or all but
+    one, whichever agrees best) predicts the marker's centre within ``MARKER_AGREE`` squares (of
+    the marker's own size in the image). Markers lie >= 1.4 squares apart, so a marker decoded
+    with a wrong id is off by at least that much; a marker without a decoded neighbour is not
+    confirmed."""
+    ids = np.array(sorted(found))
+    m = len(ids)
+    if m < 2:
         return []
-    row = {int(i): k for k, i in enumerate(ids_all)}
-    pos = np.array([board_pts[row[i]] for i in ids])  # (M, 4, 2) squares
-    img = np.array([found[i] for i in ids])
+    pos = np.array([pos_of[i] for i in ids])  # (M, 4, 2) squares
+    img = np.array([found[i] for i in ids])   # (M, 4, 2) px
     centre = pos.mean(1)
-    keep = []
-    for a, i in enumerate(ids):
-        d = np.hypot(*(centre - centre[a]).T)
-        nb = np.nonzero((d > 0) & (d <= NEIGHBOUR_SQUARES))[0]
+    D = np.hypot(*(centre[:, None] - centre[None]).transpose(2, 0, 1))
+    NB = (D > 0) & (D <= NEIGHBOUR_SQUARES)
+    owner, sets = [], []
+    for a in range(m):  # the neighbour sets of every marker: all, then each left out
+        nb = np.nonzero(NB[a])[0]
         if nb.size == 0:
             continue
-        side = np.mean(np.hypot(*(img[a] - np.roll(img[a], 1, axis=0)).T)) / np.mean(
-            np.hypot(*(pos[a] - np.roll(pos[a], 1, axis=0)).T))  # px per square
-        subsets = [nb] + ([np.delete(nb, k) for k in range(nb.size)] if nb.size >= 2 else [])
-        best = np.inf
-        for sset in subsets:
-            H = _homography(pos[sset].reshape(-1, 2), img[sset].reshape(-1, 2))
-            if H is None:
-                continue
-            best = min(best, float(np.hypot(*(_apply(H, centre[a])[0] - img[a].mean(0)))) / side)
-            if best <= MARKER_AGREE:
-                break
-        if best <= MARKER_AGREE:
-            keep.append(i)
-    return keep
+        owner.append(a)
+        sets.append(nb)
+        if nb.size >= 2:
+            for k in range(nb.size):
+                owner.append(a)
+                sets.append(np.delete(nb, k))
+    if not owner:
+        return []
+    owner = np.array(owner)
+    width = max(len(s) for s in sets)
+    idx = np.zeros((len(sets), width), int)
+    use = np.zeros((len(sets), width), bool)
+    for r, s in enumerate(sets):
+        idx[r, :len(s)] = s
+        use[r, :len(s)] = True
+    S = len(owner)
+    H = _homographies(pos[idx].reshape(S, 4 * width, 2), img[idx].reshape(S, 4 * width, 2),
+                      np.repeat(use, 4, axis=1))
+    pred, _, _ = _maps(H, centre[owner])
+    side = np.mean(np.hypot(*(img - np.roll(img, 1, axis=1)).transpose(2, 0, 1)), axis=1) / np.mean(
+        np.hypot(*(pos - np.roll(pos, 1, axis=1)).transpose(2, 0, 1)), axis=1)  # px per square
+    err = np.hypot(*(pred - img.mean(1)[owner]).T) / side[owner]
+    best = np.full(m, np.inf)
+    np.fmin.at(best, owner, np.where(np.isfinite(err), err, np.inf))
+    return [int(i) for i in ids[best <= MARKER_AGREE]]
 
 
-def _predict_corners(cboard, found, keep, ids_all, board_pts):
-    """Per inner corner: its predicted pixel, from a homography of the corners of the confirmed
-    markers within ``NEIGHBOUR_SQUARES`` of it (at least two markers, nearest first, at most 4),
-    and the local map (A (2, 2), Q (2, 3)) of that homography in board squares; NaN where fewer
-    than two markers support it."""
-    rows, cols = cboard.rows - 1, cboard.cols - 1
+def _predict_corners(shape, found, keep, pos_of):
+    """Per inner corner (row-major over ``shape`` = (rows, cols)): its predicted pixel from the
+    homography of the corners of the (at most 4) nearest confirmed markers within
+    ``NEIGHBOUR_SQUARES``, at least two, and the local maps (A, Q) of that homography; NaN where
+    fewer than two markers support it."""
+    rows, cols = shape
     n = rows * cols
-    pred = np.full((n, 2), np.nan)
-    A = np.full((n, 2, 2), np.nan)
-    Q = np.zeros((n, 2, 3))
-    if len(keep) < 2:
-        return pred, A, Q
-    pos = np.array([board_pts[np.nonzero(ids_all == i)[0][0]] for i in keep])  # (M, 4, 2)
-    img = np.array([found[i] for i in keep])
-    centre = pos.mean(1)
     cc, rr = np.meshgrid(np.arange(cols, dtype=float), np.arange(rows, dtype=float))
     bp = np.column_stack([cc.ravel(), rr.ravel()])
-    e = 1e-3
-    for k in range(n):
-        d = np.hypot(*(centre - bp[k]).T)
-        near = np.argsort(d)
-        near = near[d[near] <= NEIGHBOUR_SQUARES][:4]
-        if near.size < 2:
-            continue
-        H = _homography(pos[near].reshape(-1, 2), img[near].reshape(-1, 2))
-        if H is None:
-            continue
-        p = bp[k]
-        pts = _apply(H, np.array([p, p + [e, 0], p - [e, 0], p + [0, e], p - [0, e], p + [e, e], p - [e, e]]))
-        pred[k] = pts[0]
-        A[k] = np.column_stack([(pts[1] - pts[2]) / (2 * e), (pts[3] - pts[4]) / (2 * e)])
-        dxx = (pts[1] + pts[2] - 2 * pts[0]) / e ** 2
-        dyy = (pts[3] + pts[4] - 2 * pts[0]) / e ** 2
-        dxy = ((pts[5] + pts[6] - 2 * pts[0]) / e ** 2 - dxx - dyy) / 2
-        Q[k] = np.column_stack([dxx / 2, dxy, dyy / 2])
-    return pred, A, Q
+    if len(keep) < 2:
+        return np.full((n, 2), np.nan), np.full((n, 2, 2), np.nan), np.zeros((n, 2, 3))
+    pos = np.array([pos_of[i] for i in keep])  # (M, 4, 2)
+    img = np.array([found[i] for i in keep])
+    d = np.hypot(*(pos.mean(1)[None] - bp[:, None]).transpose(2, 0, 1))  # (n, M)
+    k = min(4, len(keep))
+    near = np.argsort(d, axis=1)[:, :k]
+    use = np.take_along_axis(d, near, 1) <= NEIGHBOUR_SQUARES
+    use &= (use.sum(1) >= 2)[:, None]
+    H = _homographies(pos[near].reshape(n, 4 * k, 2), img[near].reshape(n, 4 * k, 2), np.repeat(use, 4, axis=1))
+    return _maps(H, bp)
+
+
+def _window(G, nodes, exclude_self):
+    """The placed nodes of the 5x5 neighbourhood of grid ``nodes`` (i, j) of ``G`` (rows, cols, 2):
+    board offsets (25, 2), their pixels (N, 25, 2), weights (N, 25) (Gaussian, sigma 1.5 steps;
+    0 = not placed) and whether they fix a homography (two rows or two columns of the window
+    with two nodes each: no three of some four are collinear)."""
+    rows, cols = G.shape[:2]
+    off = np.stack(np.meshgrid(np.arange(-2, 3), np.arange(-2, 3)), -1).reshape(-1, 2)  # (dx, dy)
+    Gp = np.full((rows + 4, cols + 4, 2), np.nan)
+    Gp[2:-2, 2:-2] = G
+    ii, jj = nodes
+    blk = Gp[ii[:, None] + 2 + off[None, :, 1], jj[:, None] + 2 + off[None, :, 0]]  # (N, 25, 2)
+    ok = np.isfinite(blk[..., 0])
+    if exclude_self:
+        ok[:, 12] = False
+    w = np.where(ok, np.exp(-(off ** 2).sum(1) / (2 * 1.5 ** 2))[None], 0.0)
+    g = ok.reshape(-1, 5, 5)
+    fixed = ((g.sum(2) >= 2).sum(1) >= 2) | ((g.sum(1) >= 2).sum(1) >= 2)
+    return off.astype(float), blk, w, fixed
+
+
+def _neighbour_prediction(G, nodes, exclude_self=True):
+    """Prediction of grid nodes by the homography of their placed 5x5 neighbours: pixel (N, 2),
+    local maps A (N, 2, 2), Q (N, 2, 3); NaN where the neighbours do not fix one."""
+    off, blk, w, fixed = _window(G, nodes, exclude_self)
+    n = len(nodes[0])
+    H = _homographies(np.broadcast_to(off, (n, 25, 2)), blk, np.where(fixed[:, None], w, 0.0))
+    return _maps(H, np.zeros((n, 2)))
+
+
+def _drop_disagreeing(G, thr=NEIGHBOUR_AGREE, rounds=6):
+    """Remove, worst first, the nodes of ``G`` (rows, cols, 2) farther than ``thr`` shortest
+    lattice steps from the homography of their 5x5 neighbours (left out themselves); nodes whose
+    neighbours do not fix a homography are not judged here (their markers vouch for them). In
+    place; returns the number removed."""
+    removed = 0
+    for _ in range(rounds):
+        placed = np.isfinite(G[..., 0])
+        nodes = np.nonzero(placed)
+        if not nodes[0].size:
+            break
+        p, A, _ = _neighbour_prediction(G, nodes)
+        R = np.zeros(G.shape[:2], np.float32)
+        with np.errstate(invalid="ignore"):
+            R[nodes] = np.nan_to_num(np.hypot(*(G[nodes] - p).T) / _lattice_scale(A))
+        bad = R > thr
+        if not bad.any():
+            break
+        worst = bad & (R >= cv2.dilate(R, np.ones((5, 5), np.uint8)))
+        G[worst] = np.nan
+        removed += int(worst.sum())
+    return removed
 
 
 def _symmetric_radius(cboard):
@@ -151,13 +242,15 @@ def _symmetric_radius(cboard):
 
 
 def _refine(refiner, c, A, Q, rho, rounds=3, inner=4):
-    """Point-symmetry Gauss-Newton of corners ``c`` (N, 2) with local maps A, Q; returns the
-    refined corners and the fraction of usable (in-image) samples."""
+    """Point-symmetry Gauss-Newton of corners ``c`` (N, 2) with local maps A, Q (window +/-rho
+    squares, at most the refiner's cap in px); returns the refined corners and the fraction of
+    usable (in-image) samples."""
     c = c.copy()
-    spacing = np.sqrt(np.abs(np.linalg.det(A)))
     frac = np.ones(len(c))
-    med = float(np.median(spacing))
-    xy, qq, wk, rho_used = refiner.pattern(med, rho, len(c))
+    if not len(c):
+        return c, frac
+    spacing = np.sqrt(np.abs(np.linalg.det(A)))
+    xy, qq, wk, rho_used = refiner.pattern(float(np.median(spacing)), rho, len(c))
     P2 = refiner._offsets(A, Q, xy, qq)
     lim = 0.5 * rho_used * spacing
     for _ in range(rounds):
@@ -171,7 +264,8 @@ def _refine(refiner, c, A, Q, rho, rounds=3, inner=4):
 
 def _colours(refiner, c, A, black_plus, t):
     """Contrast of each corner: mean of its two white-square samples minus its two black ones, at
-    +/-t squares along the board's diagonals (smoothed image); and the symmetry residual there."""
+    +/-t squares along the board's diagonals (smoothed image); and the larger difference within
+    a colour."""
     offs = np.array([[1, 1], [-1, -1], [1, -1], [-1, 1]], float) * t
     pts = c[:, None, :] + np.einsum("nij,kj->nki", A, offs)
     vals = np.full((len(c), 4), np.nan)
@@ -187,9 +281,9 @@ def _colours(refiner, c, A, black_plus, t):
 
 def _checks(refiner, c, p0, A, frac, black_plus, rho, ref_contrast):
     """The checks of refined corners ``c`` predicted at ``p0``: moved at most ``MAX_MOVE``
-    squares, window in the image, and (with ``ref_contrast``, the board's median contrast) the
-    colours of the corner's id: its white squares brighter than its black ones by 40 % of the
-    board's contrast, the two squares of each colour alike."""
+    squares, window in the image (90 % of its weight), and (with ``ref_contrast``, the board's
+    median contrast) the colours of the corner's id: its white squares brighter than its black
+    ones by 40 % of the board's contrast, the two squares of each colour alike."""
     spacing = np.sqrt(np.abs(np.linalg.det(A)))
     with np.errstate(invalid="ignore"):
         moved = np.hypot(*(c - p0).T) / spacing
@@ -201,30 +295,10 @@ def _checks(refiner, c, p0, A, frac, black_plus, rho, ref_contrast):
     return good
 
 
-def _predict_from_fit(G, nodes):
-    """Prediction of grid nodes from the weighted quadratic fit of their placed 5x5 neighbours
-    (the constant term of :func:`lenscal.detect.subpixel._local_maps`'s fit)."""
-    from .subpixel import _BASIS, _HALF, _OFFX, _OFFY, _WBASIS
-    n0, n1 = G.shape[:2]
-    Gp = np.full((n0 + 2 * _HALF, n1 + 2 * _HALF, 2), np.nan)
-    Gp[_HALF:-_HALF, _HALF:-_HALF] = G
-    ii, jj = nodes
-    blk = Gp[ii[:, None] + _HALF + _OFFY[None], jj[:, None] + _HALF + _OFFX[None]]
-    ok = np.isfinite(blk[..., 0])
-    n_nb = ok.sum(1)
-    w = np.where(ok, _WBASIS[None], 0.0)
-    y = np.where(ok[..., None], blk, 0.0)
-    WB = (w[..., None] * _BASIS[None]).transpose(0, 2, 1)
-    M = WB @ _BASIS + np.eye(6) * 1e-6
-    rhs = WB @ y
-    out = np.full((ii.size, 2), np.nan)
-    quad = n_nb >= 8
-    if quad.any():
-        out[quad] = np.linalg.solve(M[quad], rhs[quad])[:, 0]
-    lin = (~quad) & (n_nb >= 3)
-    if lin.any():
-        out[lin] = np.linalg.solve(M[lin][:, :3, :3], rhs[lin][:, :3])[:, 0]
-    return out
+def _in_image(p, w, h, margin=0.0):
+    with np.errstate(invalid="ignore"):
+        return (p[:, 0] >= margin - 0.5) & (p[:, 1] >= margin - 0.5) & (p[:, 0] <= w - 0.5 - margin) & \
+            (p[:, 1] <= h - 0.5 - margin)
 
 
 def detect_charuco(image, cboard: CharucoBoard, *, refine: bool = True) -> DetectionResult:
@@ -232,118 +306,122 @@ def detect_charuco(image, cboard: CharucoBoard, *, refine: bool = True) -> Detec
 
     Markers are decoded by OpenCV (``ArucoDetector`` + ``refineDetectedMarkers``) and kept when
     their neighbours confirm them; each inner corner with at least two confirmed markers within
-    2.3 squares is predicted by their homography, refined by point symmetry over the part of the
-    square pattern that is the same around every corner (the white gap and the markers' black
-    border; lenscal's sub-pixel method, :mod:`lenscal.detect.subpixel`), then kept only if it moved
-    less than 0.15 squares, its window lies in the image, the colours around it are those of its
-    id (black squares where the board has them), and it agrees with a leave-one-out fit of its
-    neighbouring corners. ``refine=False``: the predictions only (checked the same way).
+    2.3 squares is predicted by their homography and refined by point symmetry over the part of
+    the pattern that is the same around every corner (the white gap and the markers' black
+    border; lenscal's sub-pixel method, :mod:`lenscal.detect.subpixel`), a second time with the
+    local maps of its refined neighbours. A corner is kept only if it moved less than 0.15
+    squares, its window lies in the image, the colours around it are those of its id, and it
+    lies within 0.2 lattice steps of the homography of its refined 5x5 neighbours (left out).
+    Corners next to kept ones (no marker prediction, e.g. markers cut by the image border) are
+    then predicted by that homography, refined and checked the same way. ``refine=False``: the
+    markers' predictions only (OpenCV's method, checked by markers only).
 
-    Returns a :class:`DetectionResult` over ``(rows-1)*(cols-1)`` corners (row-major by id, NaN
-    where not found); ``found`` when at least 6 corners are.
+    Returns a :class:`DetectionResult` over the ``(rows-1)*(cols-1)`` corners (row-major by id,
+    NaN where not found); ``found`` when at least ``MIN_CORNERS`` are.
     """
+    if not isinstance(cboard, CharucoBoard):
+        raise InputError("`cboard` must be a lenscal.board.CharucoBoard")
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)
         return _detect(image, cboard, refine)
 
 
+def _gray_u8(image):
+    """(float grey, uint8 grey) of an image array or path; a uint8 grey array is used as is."""
+    if isinstance(image, np.ndarray) and image.dtype == np.uint8 and image.ndim == 2:
+        return image.astype(np.float32), image
+    g = _as_float_gray(image)
+    return g, _as_u8(g)
+
+
 def _detect(image, cboard, refine):
     t0 = time.perf_counter()
-    if not isinstance(cboard, CharucoBoard):
-        raise InputError("`cboard` must be a lenscal.board.CharucoBoard")
-    g = _as_float_gray(image)
+    g, u8 = _gray_u8(image)
     h, w = g.shape
     rows, cols = cboard.rows - 1, cboard.cols - 1
     n = rows * cols
+    stats = {}
 
     def result(q, msg):
+        q[~_in_image(q, w, h)] = np.nan
         cnt = int(np.all(np.isfinite(q), 1).sum())
-        return DetectionResult(q, cnt >= 6, "charuco" + ("+refine" if refine else "") if cnt >= 6 else "none",
+        found = cnt >= MIN_CORNERS
+        if not found and not msg:
+            msg = f"only {cnt} corners found (at least {MIN_CORNERS} needed)"
+        return DetectionResult(q, found, ("charuco+refine" if refine else "charuco") if found else "none",
                                msg, cols, rows, (w, h), time.perf_counter() - t0)
-    u8 = _as_u8(g)
-    found = _markers(u8, cboard)
-    ids_all, board_pts = cboard.markers()
-    if not found:
-        return result(np.full((n, 2), np.nan), "no marker of the board found")
-    keep = _consistent_markers(found, ids_all, board_pts)
-    pred, A, Q = _predict_corners(cboard, found, keep, ids_all, board_pts)
-    ok = np.isfinite(pred[:, 0])
-    with np.errstate(invalid="ignore"):
-        ok &= (pred[:, 0] >= 0) & (pred[:, 1] >= 0) & (pred[:, 0] <= w - 1) & (pred[:, 1] <= h - 1)
-    idx = np.nonzero(ok)[0]
+    ids_all, pts = cboard.markers()
+    pos_of = dict(zip(ids_all.tolist(), pts))
+    found = _markers(u8, cboard, ids_all)
     q = np.full((n, 2), np.nan)
+    if not found:
+        return result(q, "no marker of the board found")
+    keep = _confirmed_markers(found, pos_of)
+    pred, A, Q = _predict_corners((rows, cols), found, keep, pos_of)
+    idx = np.nonzero(np.isfinite(pred[:, 0]) & _in_image(pred, w, h))[0]
+    stats = f"{len(found)} markers ({len(keep)} confirmed), {idx.size} corners predicted"
     if idx.size == 0:
-        return result(q, f"{len(found)} markers, {len(keep)} confirmed: no corner predicted")
+        return result(q, stats + ": none in the image")
+    if not refine:
+        q[idx] = pred[idx]
+        return result(q, "" if idx.size >= MIN_CORNERS else stats)
     refiner = _Refiner(g)
     rho = _symmetric_radius(cboard)
-    c = pred[idx]
-    Ai, Qi = A[idx], Q[idx]
-    frac = np.ones(len(idx))
-    if refine:
-        c, frac = _refine(refiner, c, Ai, Qi, rho)
-        # second pass: local maps from the refined neighbours where there are enough of them
-        G = np.full((rows, cols, 2), np.nan)
-        G.reshape(-1, 2)[idx] = c
-        A2, Q2, nb = _local_maps(G, np.unravel_index(idx, (rows, cols)))
-        use = nb >= 9
-        Ai = np.where(use[:, None, None], A2, Ai)
-        Qi = np.where(use[:, None, None], Q2, Qi)
-        c2, frac2 = _refine(refiner, c, Ai, Qi, rho, rounds=2)
-        c, frac = c2, np.minimum(frac, frac2)
     black_plus = cboard.black_towards_plus().ravel()
-    good = _checks(refiner, c, pred[idx], Ai, frac, black_plus[idx], rho, None)
-    ref_contrast = float(np.nanmedian(_colours(refiner, c[good], Ai[good], black_plus[idx][good], 0.5 * rho)[0])) \
+    c, frac = _refine(refiner, pred[idx], A[idx], Q[idx], rho)
+    # second pass: local maps from the refined neighbours where there are enough of them
+    G = np.full((rows, cols, 2), np.nan)
+    G.reshape(-1, 2)[idx] = c
+    A2, Q2, nb = _local_maps(G, np.unravel_index(idx, (rows, cols)))
+    use = (nb >= 9)[:, None, None]
+    Ai, Qi = np.where(use, A2, A[idx]), np.where(use, Q2, Q[idx])
+    c2, frac2 = _refine(refiner, c, Ai, Qi, rho, rounds=2)
+    frac = np.minimum(frac, frac2)
+    good = _checks(refiner, c2, pred[idx], Ai, frac, black_plus[idx], rho, None)
+    ref_contrast = float(np.nanmedian(_colours(refiner, c2[good], Ai[good], black_plus[idx][good], 0.5 * rho)[0])) \
         if good.any() else np.nan
-    good = _checks(refiner, c, pred[idx], Ai, frac, black_plus[idx], rho, ref_contrast)
-    q[idx[good]] = c[good]
-    G = q.reshape(rows, cols, 2)
-    _drop_outliers(G, thr=LOO_THRESHOLD)
-    # growth: corners next to accepted ones (no marker prediction, or one that failed) predicted
-    # from the accepted neighbours' local quadratic map, refined and checked the same way
-    if refine and np.isfinite(ref_contrast):
-        tried = np.zeros((rows, cols), bool)
-        for _ in range(4):
-            placed = np.isfinite(G[..., 0])
-            nb = cv2.filter2D(placed.astype(np.float32), -1, np.ones((3, 3), np.float32),
-                              borderType=cv2.BORDER_CONSTANT)
-            todo = ~placed & ~tried & (nb >= 3)
-            if not todo.any():
-                break
-            tried |= todo
-            nodes = np.nonzero(todo)
-            A3, Q3, n3 = _local_maps(G, nodes)
-            p3 = _predict_from_fit(G, nodes)
-            sel = (n3 >= 4) & np.all(np.isfinite(p3), 1)
-            with np.errstate(invalid="ignore"):
-                sel &= (p3[:, 0] >= 0) & (p3[:, 1] >= 0) & (p3[:, 0] <= w - 1) & (p3[:, 1] <= h - 1)
-            if not sel.any():
-                break
-            ii, jj = nodes[0][sel], nodes[1][sel]
-            c3, f3 = _refine(refiner, p3[sel], A3[sel], Q3[sel], rho)
-            k3 = ii * cols + jj
-            ok3 = _checks(refiner, c3, p3[sel], A3[sel], f3, black_plus[k3], rho, ref_contrast)
-            if not ok3.any():
-                break
-            trial = G.copy()
-            trial[ii[ok3], jj[ok3]] = c3[ok3]
-            _drop_outliers(trial, thr=LOO_THRESHOLD)
-            G[:] = trial
-    # neighbours: leave-one-out quadratic fit of the 5x5 neighbourhood (where there are 7+)
-    with np.errstate(invalid="ignore"):
-        out = (q[:, 0] < -0.5) | (q[:, 1] < -0.5) | (q[:, 0] > w - 0.5) | (q[:, 1] > h - 0.5)
-    q[out] = np.nan
+    if not np.isfinite(ref_contrast) or ref_contrast <= 0:
+        return result(q, stats + ": no corner passed the checks")
+    good &= _checks(refiner, c2, pred[idx], Ai, frac, black_plus[idx], rho, ref_contrast)
+    q[idx[good]] = c2[good]
+    G = q.reshape(rows, cols, 2)  # a view of q
+    _drop_disagreeing(G)
+    # growth: corners next to kept ones predicted by the homography of their kept neighbours,
+    # refined and checked the same way (markers cut by the image border leave such corners)
+    tried = np.zeros((rows, cols), bool)
+    grown = 0
+    for _ in range(6):
+        placed = np.isfinite(G[..., 0])
+        nb3 = cv2.filter2D(placed.astype(np.float32), -1, np.ones((3, 3), np.float32),
+                           borderType=cv2.BORDER_CONSTANT)
+        todo = ~placed & ~tried & (nb3 >= 2.5)
+        if not todo.any():
+            break
+        tried |= todo
+        nodes = np.nonzero(todo)
+        p3, A3, Q3 = _neighbour_prediction(G, nodes, exclude_self=False)
+        sel = np.isfinite(p3[:, 0]) & _in_image(p3, w, h)
+        if not sel.any():
+            continue
+        ii, jj = nodes[0][sel], nodes[1][sel]
+        c3, f3 = _refine(refiner, p3[sel], A3[sel], Q3[sel], rho)
+        k3 = ii * cols + jj
+        ok3 = _checks(refiner, c3, p3[sel], A3[sel], f3, black_plus[k3], rho, ref_contrast)
+        if not ok3.any():
+            continue
+        G[ii[ok3], jj[ok3]] = c3[ok3]
+        grown += int(ok3.sum())
+        _drop_disagreeing(G)
     cnt = int(np.all(np.isfinite(q), 1).sum())
-    msg = (f"{len(found)} markers ({len(keep)} confirmed), {idx.size} corners predicted, {cnt} kept"
-           )
-    return result(q, msg)
+    return result(q, "" if cnt >= MIN_CORNERS else f"{stats}, {cnt} kept ({grown} grown from neighbours)")
 
 
 def opencv_charuco(image, cboard: CharucoBoard) -> np.ndarray:
     """OpenCV's own ``cv2.aruco.CharucoDetector`` alone (for comparison): corners (N, 2) by id,
     NaN where it reports none."""
-    g = _as_float_gray(image)
+    _, u8 = _gray_u8(image)
     det = cv2.aruco.CharucoDetector(cboard.cv_board())
-    cc, ci, _, _ = det.detectBoard(_as_u8(g))
+    cc, ci, _, _ = det.detectBoard(u8)
     q = np.full(((cboard.rows - 1) * (cboard.cols - 1), 2), np.nan)
     if ci is not None and len(ci):
         q[np.asarray(ci).ravel()] = np.asarray(cc, float).reshape(-1, 2)
