@@ -12,7 +12,7 @@ from pathlib import Path
 from ..errors import EstimationError, InputError
 
 __all__ = ["Parser", "option_value", "fit_options", "add_fit_options", "parse_board", "add_detect_options",
-           "detect_from_args", "check_alpha", "OUTPUT_DIR_FILES", "check_output_dir", "selection_lines"]
+           "detect_from_args", "charuco_from_args", "check_alpha", "OUTPUT_DIR_FILES", "check_output_dir", "selection_lines"]
 
 
 class Parser(argparse.ArgumentParser):
@@ -102,17 +102,23 @@ def detect_from_args(args, *, with_failures=False):
     (and the {name: reason} of the images without a board if ``with_failures``).
     Per-image failures are printed by name; nothing usable -> InputError (exit 2)."""
     from ..detect import detect_images
+    cboard = charuco_from_args(args)
     if not args.board:
         raise InputError("give --board COLSxROWS (inner corners) with images")
-    cols, rows = parse_board(args.board)
+    if cboard is None:
+        cols, rows = parse_board(args.board)
     if args.overlays:
         Path(args.overlays).mkdir(parents=True, exist_ok=True)
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", RuntimeWarning)  # empty-slice means inside the refinement
-            obs, failures = detect_images(args.images, cols, rows, spacing=args.spacing, unit=args.unit,
-                                          workers=args.workers, progress=not args.no_progress,
-                                          overlay_dir=args.overlays)
+            if cboard is not None:
+                obs, failures = detect_images(args.images, charuco=cboard, workers=args.workers,
+                                              progress=not args.no_progress, overlay_dir=args.overlays)
+            else:
+                obs, failures = detect_images(args.images, cols, rows, spacing=args.spacing, unit=args.unit,
+                                              workers=args.workers, progress=not args.no_progress,
+                                              overlay_dir=args.overlays)
     except EstimationError as e:
         for name, why in getattr(e, "failures", {}).items():
             print(f"{name}: {why}", file=sys.stderr)
@@ -120,14 +126,50 @@ def detect_from_args(args, *, with_failures=False):
     for name, why in failures.items():
         print(f"{name}: {why}", file=sys.stderr)
     print(f"board found in {len(obs)} of {len(obs) + len(failures)} images", file=sys.stderr)
+    if cboard is not None:
+        n = sum(v.count for v in obs.views)
+        print(f"ChArUco: {n} corners in {len(obs)} views ({n / (len(obs) * obs.board.size):.0%} of the board's "
+              f"{obs.board.size} per view; {sum(v.count < obs.board.size for v in obs.views)} partial views)",
+              file=sys.stderr)
     return (obs, failures) if with_failures else obs
+
+
+def charuco_from_args(args):
+    """The :class:`lenscal.board.CharucoBoard` of ``--charuco --board --spacing --marker
+    --dictionary`` (None without ``--charuco``); InputError for inconsistent options."""
+    from ..board import CharucoBoard
+    charuco = getattr(args, "charuco", False)
+    if not charuco:
+        if getattr(args, "marker", None) is not None or getattr(args, "dictionary", None) is not None:
+            raise InputError("--marker and --dictionary go with --charuco")
+        return None
+    if not args.board:
+        raise InputError("give --board COLSxROWS (squares of the ChArUco board, e.g. 12x9) with --charuco")
+    try:
+        c, r = args.board.lower().split("x")
+        cols, rows = int(c), int(r)
+    except (ValueError, AttributeError):
+        raise InputError(f"--board must be COLSxROWS squares with --charuco, e.g. 12x9; got {args.board!r}") from None
+    if args.marker is None or args.dictionary is None:
+        raise InputError("--charuco needs --marker (marker size, unit of --spacing) and --dictionary "
+                         "(an OpenCV name, e.g. DICT_5X5_100)")
+    return CharucoBoard(cols=cols, rows=rows, spacing=args.spacing, marker=args.marker, dictionary=args.dictionary,
+                        unit=args.unit)
 
 
 def add_detect_options(p, *, images_required):
     p.add_argument("images", nargs="+" if images_required else "*", metavar="IMAGE",
                    help="chessboard images (PNG/JPG/TIFF, grey or colour, 8/16 bit) or folders of them")
-    p.add_argument("--board", metavar="COLSxROWS", help="inner corners per row x per column, e.g. 9x6")
+    p.add_argument("--board", metavar="COLSxROWS",
+                   help="inner corners per row x per column, e.g. 9x6; with --charuco the squares, as OpenCV's "
+                        "CharucoBoard takes them, e.g. 12x9")
     p.add_argument("--spacing", type=float, default=1.0, help="square size (default 1)")
+    g = p.add_argument_group("ChArUco boards (corners identified by markers: boards cut by the image border count)")
+    g.add_argument("--charuco", action="store_true",
+                   help="the board is a ChArUco board; the observations hold its (cols-1)x(rows-1) inner corners "
+                        "by ChArUco id, null where not seen")
+    g.add_argument("--marker", type=float, metavar="SIZE", help="with --charuco: marker size (unit of --spacing)")
+    g.add_argument("--dictionary", metavar="NAME", help="with --charuco: OpenCV's ArUco dictionary, e.g. DICT_5X5_100")
     p.add_argument("--unit", default="square", help="unit of --spacing, e.g. mm (default 'square')")
     p.add_argument("--workers", type=int, default=2, help="parallel processes (default 2)")
     p.add_argument("--overlays", metavar="DIR", help="write an image per view showing the detected corners")

@@ -13,18 +13,20 @@ import numpy as np
 from .._io import write_atomic
 from .._runtime import init_worker
 from .._runtime import progress as progress_bar
-from ..board import Board
+from ..board import Board, CharucoBoard
 from ..errors import EstimationError, InputError
 from ..images import image_files, read_raw, to_gray, view_names
 from ..observations import Observations, View
+from .charuco import detect_charuco
 from .corners import DETECTORS, detect_corners, draw_corners
 from .subpixel import _check_pattern
 
 __all__ = ["detect_images"]
 
 
-def _detect_one(path, cols, rows, refine, detectors, overlay_dir, overlay_name):
-    """Worker: (size or None, DetectionResult or None, error message or None)."""
+def _detect_one(path, target, refine, detectors, overlay_dir, overlay_name):
+    """Worker: (size or None, DetectionResult or None, error message or None). ``target``:
+    (cols, rows) inner corners of a chessboard, or a :class:`CharucoBoard`."""
     try:
         raw = read_raw(path)
         g = to_gray(raw, "float", f"image '{path}'")
@@ -32,7 +34,12 @@ def _detect_one(path, cols, rows, refine, detectors, overlay_dir, overlay_name):
         return None, None, str(e)
     size = (int(g.shape[1]), int(g.shape[0]))
     try:
-        res = detect_corners(g, cols, rows, refine=refine, detectors=detectors)
+        if isinstance(target, CharucoBoard):
+            cols, rows = target.cols - 1, target.rows - 1
+            res = detect_charuco(g, target, refine=refine)
+        else:
+            cols, rows = target
+            res = detect_corners(g, cols, rows, refine=refine, detectors=detectors)
     except Exception as e:  # a detector crash on one image must not stop the run
         return size, None, f"detection failed: {type(e).__name__}: {e}"
     if overlay_dir is not None and res.count:
@@ -84,24 +91,35 @@ def _run_pool(args, results, workers, tick):
                       "detecting the remaining images in this process", RuntimeWarning, stacklevel=3)
 
 
-def detect_images(paths, cols: int, rows: int, *, spacing: float = 1.0, unit: str = "square",
+def detect_images(paths, cols: int = None, rows: int = None, *, spacing: float = 1.0, unit: str = "square",
                   workers: int = 2, progress: bool = True, overlay_dir=None, refine: bool = True,
-                  detectors=DETECTORS):
+                  detectors=DETECTORS, charuco: CharucoBoard | None = None):
     """Detect the board in every image; returns ``(Observations, failures)``.
 
     paths: image files, or folders (their images, in natural name order: img2 before img10).
     cols, rows: inner corners per row / per column; spacing, unit: the square size.
+    charuco: a :class:`lenscal.board.CharucoBoard` instead of cols/rows/spacing/unit: its
+    ``(cols-1) x (rows-1)`` inner corners by ChArUco id (:func:`lenscal.detect.charuco.detect_charuco`);
+    every view with at least ``MIN_CORNERS`` corners becomes a view, NaN where not seen.
     workers: processes (1 = in this process). progress: a progress bar on stderr (tqdm). overlay_dir: if given (an existing folder), ``<image stem>_corners.png`` with the
     detected corners drawn is written there for every image with a detection (atomically).
 
-    Views are named by file name (by path when names repeat) and kept in input order; only boards
-    found completely become views. ``failures`` maps each other image's name to the reason
+    Views are named by file name (by path when names repeat) and kept in input order; only found
+    boards become views (complete, or partial as :func:`detect_corners` allows). ``failures`` maps each other image's name to the reason
     (unreadable, board not found, ...); the run never stops for one image.
     Raises InputError for bad arguments or when the readable images differ in size, and
     EstimationError when the board was found in none of them.
     """
-    cols, rows = _check_pattern(cols, rows)
-    board = Board(rows=rows, cols=cols, spacing=spacing, unit=unit)
+    if charuco is not None:
+        if not isinstance(charuco, CharucoBoard):
+            raise InputError("`charuco` must be a lenscal.board.CharucoBoard")
+        board = charuco.board
+        cols, rows = board.cols, board.rows
+        target = charuco
+    else:
+        cols, rows = _check_pattern(cols, rows)
+        board = Board(rows=rows, cols=cols, spacing=spacing, unit=unit)
+        target = (cols, rows)
     files = image_files(paths)
     if isinstance(workers, bool) or not isinstance(workers, (int, np.integer)) or workers < 1:
         raise InputError(f"`workers` must be a positive integer, got {workers!r}")
@@ -114,7 +132,7 @@ def detect_images(paths, cols: int, rows: int, *, spacing: float = 1.0, unit: st
     names = view_names(files)
     overlay_names = [f"{Path(n).stem if len(set(names)) == len(names) else f'{k:04d}_' + f.stem}_corners.png"
                      for k, (n, f) in enumerate(zip(names, files))]
-    args = [(str(f), cols, rows, refine, detectors, overlay_dir, on) for f, on in zip(files, overlay_names)]
+    args = [(str(f), target, refine, detectors, overlay_dir, on) for f, on in zip(files, overlay_names)]
     results = [None] * len(files)
     bar = progress_bar(len(files), "detect", unit="img", enabled=progress)
     failed_so_far = [0]
@@ -151,7 +169,8 @@ def detect_images(paths, cols: int, rows: int, *, spacing: float = 1.0, unit: st
         raise InputError(f"images differ in size: {desc}; calibrate each camera/resolution separately")
     if not views:
         first = next(iter(failures.items()), ("", ""))
-        err = EstimationError(f"the {cols}x{rows} board was found in none of the {len(files)} images "
+        what = repr(charuco) if charuco is not None else f"the {cols}x{rows} board"
+        err = EstimationError(f"{what} was found in none of the {len(files)} images "
                               f"(e.g. {first[0]}: {first[1]})")
         err.failures = failures  # {name: reason} of every image, for callers that list them
         raise err
