@@ -116,9 +116,11 @@ def _cmd_detect(args) -> int:
 
 
 def register_cli(sub) -> None:
-    d = sub.add_parser("detect", help="find chessboard corners in images",
+    d = sub.add_parser("detect", help="find chessboard (or ChArUco) corners in images",
                        description="lenscal's grid detector (OpenCV's detectors as fallbacks), then its own sub-pixel refinement; consistent corner "
-                       "order across views; per-image failures reported by name without stopping the run.")
+                       "order across views; per-image failures reported by name without stopping the run. With --charuco: "
+                       "ChArUco boards (markers decoded by OpenCV, corners refined and checked by lenscal), boards cut "
+                       "by the image border kept as partial views.")
     add_detect_options(d, images_required=True)
     d.add_argument("--output", required=True, metavar="FILE", help="observations file to write")
     d.set_defaults(run=_cmd_detect)
