@@ -19,7 +19,8 @@ bring to the calibration (issue 12).
    (a) rendered with blur 0.7 + noise 2 and detected by lenscal, ``--seeds`` pose sets;
    (b) the truth corners plus Gaussian noise sigma 0.1 px (the visible ones), ``--seeds-noise`` sets.
 
-Run: ``python benchmarks/bench_charuco.py [--quick] [--views 24] [--level hard ...] [--no-calib]``.
+Run: ``python benchmarks/bench_charuco.py [--quick] [--views 24] [--level hard ...] [--no-calib]``;
+``--write-views DIR --views N`` writes N rendered views (hard lens) and their truth for the CLI.
 """
 from __future__ import annotations
 
@@ -176,6 +177,25 @@ def _coverage_fraction(cov):
     return float(cov["filled_fraction"])
 
 
+def write_views(folder, n, level="hard", seed=0):
+    """Write ``n`` rendered ChArUco views (half cut across an image corner; blur 0.7 + noise 2) as
+    ``folder/view00.png ...`` and their truth ``folder/truth.json`` (K, distortion, poses, corners)."""
+    import json
+    from pathlib import Path
+    out = Path(folder)
+    out.mkdir(parents=True, exist_ok=True)
+    K, d = _camera(level)
+    poses = charuco_poses(CB, K, d, SIZE, n, rng=seed)
+    images, truth, visible = render_charuco_views(CB, K, d, SIZE, poses, rng=seed + 1, **CONDITIONS["blur 0.7 + noise 2"])
+    for j, img in enumerate(images):
+        cv2.imwrite(str(out / f"view{j:02d}.png"), img)
+    (out / "truth.json").write_text(json.dumps({
+        "board": CB.to_dict(), "image_size": list(SIZE), "camera_matrix": K.tolist(), "distortion": d.to_dict(),
+        "views": [dict(p, name=f"view{j:02d}.png", corners=[c.tolist() if v else None for c, v in zip(q, vis)])
+                  for j, (p, q, vis) in enumerate(zip(poses, truth, visible))]}))
+    print(f"wrote {n} views and truth.json into {out}")
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--views", type=int, default=24)
@@ -186,7 +206,11 @@ def main():
     ap.add_argument("--seeds-noise", type=int, default=20)
     ap.add_argument("--no-calib", action="store_true")
     ap.add_argument("--quick", action="store_true")
+    ap.add_argument("--write-views", metavar="DIR", help="only write --views rendered views (hard lens) and their truth")
     a = ap.parse_args()
+    if a.write_views:
+        write_views(a.write_views, a.views)
+        return
     if a.quick:
         a.views, a.repeat, a.seeds, a.seeds_noise = 8, 1, 1, 3
     cv2.setNumThreads(1)
