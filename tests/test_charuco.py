@@ -99,6 +99,27 @@ def test_targets_blur_noise(views):
     assert found >= f_cv and rms < rms_cv
 
 
+def test_occluders_leave_no_wrong_corner(views):
+    """Bars and patches across the board (a bright line through a corner is point-symmetric
+    itself): the corners they touch are dropped, never moved."""
+    _, _, (images, truth, visible) = views
+    rng = np.random.default_rng(0)
+    occluded = []
+    for img in images:
+        img = img.copy()
+        for _ in range(4):
+            x, y = (int(v) for v in rng.integers(0, [600, 440]))
+            w, h = (int(v) for v in rng.integers(10, 120, 2))
+            col = int(rng.choice([0, 128, 255]))
+            if rng.random() < 0.5:
+                cv2.rectangle(img, (x, y), (x + w, y + h), col, -1)
+            else:
+                cv2.line(img, (x, y), (x + 3 * w, y + h), col, int(rng.integers(2, 8)))
+        occluded.append(img)
+    found, wrong, _ = _score(lambda im: detect_charuco(im, CB).corners, occluded, truth, visible)
+    assert wrong == 0 and found > 0.7, (found, wrong)
+
+
 def test_same_pixel_convention_as_opencv(views):
     _, (images, _, _), _ = views
     ours = detect_charuco(images[0], CB).corners

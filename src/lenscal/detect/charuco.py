@@ -25,7 +25,9 @@ __all__ = ["detect_charuco", "opencv_charuco", "MIN_CORNERS"]
 NEIGHBOUR_SQUARES = 2.3   # markers this close (board distance, squares) support a marker or a corner
 MARKER_AGREE = 0.5        # a marker's centre agrees with its neighbours' prediction within this (squares)
 MAX_MOVE = 0.15           # refinement may move a corner this far from its prediction (squares)
-NEIGHBOUR_AGREE = 0.2     # a corner agrees with the homography of its refined neighbours (lattice steps)
+NEIGHBOUR_AGREE = 0.2     # a corner agrees with the homography of its refined 5x5 neighbours (lattice steps)
+NEIGHBOUR_AGREE_NEAR = 0.1  # ... of its 3x3 neighbours, where they fix one (true corners: < 0.08)
+MAX_ASYMMETRY = 0.07      # RMS point-symmetry residual in the window, of the board's contrast (true: < 0.03)
 MIN_CORNERS = 6           # a view with fewer corners is not ``found``
 
 
@@ -180,51 +182,68 @@ def _predict_corners(shape, found, keep, pos_of):
     return _maps(H, bp)
 
 
-def _window(G, nodes, exclude_self):
-    """The placed nodes of the 5x5 neighbourhood of grid ``nodes`` (i, j) of ``G`` (rows, cols, 2):
-    board offsets (25, 2), their pixels (N, 25, 2), weights (N, 25) (Gaussian, sigma 1.5 steps;
-    0 = not placed) and whether they fix a homography (two rows or two columns of the window
-    with two nodes each: no three of some four are collinear)."""
+def _window(G, nodes, exclude_self, half=2):
+    """The placed nodes of the (2 half + 1)^2 neighbourhood of grid ``nodes`` (i, j) of ``G``
+    (rows, cols, 2): board offsets (S, 2), their pixels (N, S, 2), weights (N, S) (Gaussian,
+    sigma 1.5 steps; 0 = not placed) and whether they fix a homography (two rows or two columns
+    of the window with two nodes each: no three of some four are collinear)."""
     rows, cols = G.shape[:2]
-    off = np.stack(np.meshgrid(np.arange(-2, 3), np.arange(-2, 3)), -1).reshape(-1, 2)  # (dx, dy)
-    Gp = np.full((rows + 4, cols + 4, 2), np.nan)
-    Gp[2:-2, 2:-2] = G
+    n = 2 * half + 1
+    off = np.stack(np.meshgrid(np.arange(-half, half + 1), np.arange(-half, half + 1)), -1).reshape(-1, 2)  # (dx, dy)
+    Gp = np.full((rows + 2 * half, cols + 2 * half, 2), np.nan)
+    Gp[half:rows + half, half:cols + half] = G
     ii, jj = nodes
-    blk = Gp[ii[:, None] + 2 + off[None, :, 1], jj[:, None] + 2 + off[None, :, 0]]  # (N, 25, 2)
+    blk = Gp[ii[:, None] + half + off[None, :, 1], jj[:, None] + half + off[None, :, 0]]  # (N, S, 2)
     ok = np.isfinite(blk[..., 0])
     if exclude_self:
-        ok[:, 12] = False
+        ok[:, n * n // 2] = False
     w = np.where(ok, np.exp(-(off ** 2).sum(1) / (2 * 1.5 ** 2))[None], 0.0)
-    g = ok.reshape(-1, 5, 5)
+    g = ok.reshape(-1, n, n)
     fixed = ((g.sum(2) >= 2).sum(1) >= 2) | ((g.sum(1) >= 2).sum(1) >= 2)
     return off.astype(float), blk, w, fixed
 
 
-def _neighbour_prediction(G, nodes, exclude_self=True):
-    """Prediction of grid nodes by the homography of their placed 5x5 neighbours: pixel (N, 2),
-    local maps A (N, 2, 2), Q (N, 2, 3); NaN where the neighbours do not fix one."""
-    off, blk, w, fixed = _window(G, nodes, exclude_self)
+def _neighbour_prediction(G, nodes, exclude_self=True, half=2):
+    """Prediction of grid nodes by the homography of their placed (2 half + 1)^2 neighbours:
+    pixel (N, 2), local maps A (N, 2, 2), Q (N, 2, 3); NaN where the neighbours do not fix one."""
+    off, blk, w, fixed = _window(G, nodes, exclude_self, half)
     n = len(nodes[0])
-    H = _homographies(np.broadcast_to(off, (n, 25, 2)), blk, np.where(fixed[:, None], w, 0.0))
+    H = _homographies(np.broadcast_to(off, (n,) + off.shape), blk, np.where(fixed[:, None], w, 0.0))
     return _maps(H, np.zeros((n, 2)))
 
 
-def _drop_disagreeing(G, thr=NEIGHBOUR_AGREE, rounds=6):
-    """Remove, worst first, the nodes of ``G`` (rows, cols, 2) farther than ``thr`` shortest
-    lattice steps from the homography of their 5x5 neighbours (left out themselves); nodes whose
-    neighbours do not fix a homography are not judged here (their markers vouch for them). In
-    place; returns the number removed."""
+def _disagreement(G, nodes):
+    """Distance of grid nodes from the homography of their neighbours (themselves left out), in
+    units of its threshold: ``NEIGHBOUR_AGREE_NEAR`` shortest lattice steps from the 3x3
+    neighbours where they fix a homography (less lens curvature over the window), else
+    ``NEIGHBOUR_AGREE`` from the 5x5 ones; each lowered to 4 times the 90th percentile of the
+    view's residuals (at most 4-fold: weakly distorted views are held tighter); NaN where
+    neither fixes a homography."""
+    out = np.full(len(nodes[0]), np.nan)
+    for half, thr in ((2, NEIGHBOUR_AGREE), (1, NEIGHBOUR_AGREE_NEAR)):
+        p, A, _ = _neighbour_prediction(G, nodes, half=half)
+        with np.errstate(invalid="ignore"):
+            r = np.hypot(*(G[nodes] - p).T) / _lattice_scale(A)
+        fin = np.isfinite(r)
+        if fin.sum() >= 10:  # the view's own lens curvature: 4 x its 90th percentile, if less
+            thr = float(np.clip(4 * np.percentile(r[fin], 90), thr / 4, thr))
+        out = np.where(fin, r / thr, out)
+    return out
+
+
+def _drop_disagreeing(G, rounds=6):
+    """Remove, worst first, the nodes of ``G`` (rows, cols, 2) that disagree with their
+    neighbours (:func:`_disagreement` > 1); nodes whose neighbours do not fix a homography are
+    not judged here (their markers vouch for them). In place; returns the number removed."""
     removed = 0
     for _ in range(rounds):
         placed = np.isfinite(G[..., 0])
         nodes = np.nonzero(placed)
         if not nodes[0].size:
             break
-        p, A, _ = _neighbour_prediction(G, nodes)
         R = np.zeros(G.shape[:2], np.float32)
-        with np.errstate(invalid="ignore"):
-            R[nodes] = np.nan_to_num(np.hypot(*(G[nodes] - p).T) / _lattice_scale(A))
-        bad = R > thr
+        R[nodes] = np.nan_to_num(_disagreement(G, nodes))
+        bad = R > 1.0
         if not bad.any():
             break
         worst = bad & (R >= cv2.dilate(R, np.ones((5, 5), np.uint8)))
@@ -262,6 +281,34 @@ def _refine(refiner, c, A, Q, rho, rounds=3, inner=4):
     return c, frac
 
 
+def _asymmetry(refiner, c, A, Q, rho):
+    """Weighted RMS of the point-symmetry residuals r = I(c + P+) - I(c + P-) of corners ``c``
+    (N, 2) over their refinement windows, less their best linear function of the offset (a smooth
+    illumination gradient: r = 2 g.(P+ - c)), grey levels, NaN without usable samples. An
+    occluder, a shadow edge or clutter in the window breaks the symmetry of a true corner."""
+    out = np.full(len(c), np.nan)
+    if not len(c):
+        return out
+    spacing = np.sqrt(np.abs(np.linalg.det(A)))
+    xy, qq, wk, _ = refiner.pattern(float(np.median(spacing)), rho, len(c))
+    P2 = refiner._offsets(A, Q, xy, qq)
+    K = len(wk)
+    for sg, m in refiner._sigma_groups(_lattice_scale(A)):
+        v, _, _ = refiner.sample(refiner.smoothed(sg), c[m, None, :] + P2[m])
+        r = v[:, :K] - v[:, K:]
+        ok = np.isfinite(r)
+        w = np.where(ok, wk[None], 0.0)
+        r = np.where(ok, r, 0.0)
+        L = (P2[m, :K] - P2[m, K:]) / 2  # (n, K, 2) half the pair's separation, px
+        WL = w[..., None] * L
+        M = np.einsum("nki,nkj->nij", WL, L) + np.eye(2) * 1e-9
+        g = np.linalg.solve(M, np.einsum("nki,nk->ni", WL, r)[..., None])[..., 0]
+        res = r - np.einsum("nki,ni->nk", L, g)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            out[m] = np.sqrt((w * res ** 2).sum(1) / w.sum(1))
+    return out
+
+
 def _colours(refiner, c, A, black_plus, t):
     """Contrast of each corner: mean of its two white-square samples minus its two black ones, at
     +/-t squares along the board's diagonals (smoothed image); and the larger difference within
@@ -279,11 +326,12 @@ def _colours(refiner, c, A, black_plus, t):
     return contrast, spread
 
 
-def _checks(refiner, c, p0, A, frac, black_plus, rho, ref_contrast):
-    """The checks of refined corners ``c`` predicted at ``p0``: moved at most ``MAX_MOVE``
-    squares, window in the image (90 % of its weight), and (with ``ref_contrast``, the board's
-    median contrast) the colours of the corner's id: its white squares brighter than its black
-    ones by 40 % of the board's contrast, the two squares of each colour alike."""
+def _checks(refiner, c, p0, A, Q, frac, black_plus, rho, ref_contrast):
+    """The checks of refined corners ``c`` predicted at ``p0`` (local maps A, Q): moved at most
+    ``MAX_MOVE`` squares, window in the image (90 % of its weight), and (with ``ref_contrast``,
+    the board's median contrast) the colours of the corner's id (its white squares brighter than
+    its black ones by 40 % of the board's contrast, the two squares of each colour alike) and its
+    point symmetry (:func:`_asymmetry` at most ``MAX_ASYMMETRY`` of the contrast)."""
     spacing = np.sqrt(np.abs(np.linalg.det(A)))
     with np.errstate(invalid="ignore"):
         moved = np.hypot(*(c - p0).T) / spacing
@@ -292,6 +340,11 @@ def _checks(refiner, c, p0, A, frac, black_plus, rho, ref_contrast):
         contrast, spread = _colours(refiner, c, A, black_plus, 0.5 * rho)
         with np.errstate(invalid="ignore"):
             good &= (contrast > 0.4 * ref_contrast) & (spread < 0.35 * abs(ref_contrast))
+        if good.any():
+            asym = np.full(len(c), np.inf)
+            asym[good] = _asymmetry(refiner, c[good], A[good], Q[good], rho)
+            with np.errstate(invalid="ignore"):
+                good &= asym <= MAX_ASYMMETRY * ref_contrast
     return good
 
 
@@ -377,12 +430,12 @@ def _detect(image, cboard, refine):
     Ai, Qi = np.where(use, A2, A[idx]), np.where(use, Q2, Q[idx])
     c2, frac2 = _refine(refiner, c, Ai, Qi, rho, rounds=2)
     frac = np.minimum(frac, frac2)
-    good = _checks(refiner, c2, pred[idx], Ai, frac, black_plus[idx], rho, None)
+    good = _checks(refiner, c2, pred[idx], Ai, Qi, frac, black_plus[idx], rho, None)
     ref_contrast = float(np.nanmedian(_colours(refiner, c2[good], Ai[good], black_plus[idx][good], 0.5 * rho)[0])) \
         if good.any() else np.nan
     if not np.isfinite(ref_contrast) or ref_contrast <= 0:
         return result(q, stats + ": no corner passed the checks")
-    good &= _checks(refiner, c2, pred[idx], Ai, frac, black_plus[idx], rho, ref_contrast)
+    good &= _checks(refiner, c2, pred[idx], Ai, Qi, frac, black_plus[idx], rho, ref_contrast)
     q[idx[good]] = c2[good]
     G = q.reshape(rows, cols, 2)  # a view of q
     _drop_disagreeing(G)
@@ -406,7 +459,7 @@ def _detect(image, cboard, refine):
         ii, jj = nodes[0][sel], nodes[1][sel]
         c3, f3 = _refine(refiner, p3[sel], A3[sel], Q3[sel], rho)
         k3 = ii * cols + jj
-        ok3 = _checks(refiner, c3, p3[sel], A3[sel], f3, black_plus[k3], rho, ref_contrast)
+        ok3 = _checks(refiner, c3, p3[sel], A3[sel], Q3[sel], f3, black_plus[k3], rho, ref_contrast)
         if not ok3.any():
             continue
         G[ii[ok3], jj[ok3]] = c3[ok3]
