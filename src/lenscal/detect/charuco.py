@@ -318,7 +318,7 @@ def _colours(refiner, c, A, black_plus, t):
     vals = np.full((len(c), 4), np.nan)
     for sg, m in refiner._sigma_groups(_lattice_scale(A)):
         if m.any():
-            vals[m] = refiner.sample(refiner.smoothed(min(sg, 0.7)), pts[m])[0]
+            vals[m] = refiner.sample(refiner.smoothed(sg), pts[m])[0]
     plus = vals[:, :2].mean(1)   # the (+,+) and (-,-) squares: same colour
     cross = vals[:, 2:].mean(1)
     contrast = np.where(black_plus, cross - plus, plus - cross)
