@@ -66,6 +66,11 @@ MAX_STEPS = 8     # refits along a family's ladder
 WIDE_RADIAL = 4    # a polynomial choice of this radial order or more tries the wide families
 K_SE = 1.0         # a richer model must lower the held-out error by this many standard errors
 WIDE_HALF_ANGLE = 45.0  # deg: corners seen this far from the optical axis try the wide families
+# the fisheye family fits a simpler neighbour unless its second-order score is worse by this many
+# standard errors (others: K_SE): about a richer fit that estimate is biased in this nonlinear
+# family (simulated 136-degree fisheye, sigma 0.1, seed 2: radial 2 scored 1e-4 px worse about
+# radial 3's fit, beyond K_SE, and its whole-image field error is 50x lower)
+STEP_DOWN_SE = {"fisheye": 5.0}
 
 
 def data_half_angle(obs, rf) -> float:
@@ -457,7 +462,7 @@ def select_model(obs, *, scale="auto", refine_options=None, families=("polynomia
             # lens the simpler radial 1 is within the margin and 20 % worse over the image)
             looks = [(c, m) for c, m in moves if _better(c, best, n_obs, with_cv, k_se=0.0)
                      or (family != "polynomial" and c.n_coeffs < best.n_coeffs
-                         and not _better(best, c, n_obs, with_cv))]
+                         and not _better(best, c, n_obs, with_cv, k_se=STEP_DOWN_SE.get(family)))]
             looks.sort(key=lambda cm: (cm[0].n_coeffs > best.n_coeffs, _sse(cm[0], with_cv)))  # simpler first
             visited = None
             for c, m in looks:
