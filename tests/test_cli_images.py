@@ -91,6 +91,16 @@ def test_summary_names_failures_and_gives_held_out_error(run):
     assert "notes.txt" not in err  # a folder's non-images are not photos
 
 
+def test_report_and_model_carry_the_held_out_error_printed(run):
+    """Issue 11.6: the report shows the held-out error the CLI prints (one computation, in model.json)."""
+    import html
+    out, err, _ = run
+    line = next(x for x in err.splitlines() if x.startswith("held-out ("))
+    h = load_model(out / "model.json").diagnostics["held_out"]
+    assert h["kfold"] == 5 and len(h["folds"]) == 5 and f"{h['mean_error_px']:.4f} px" in line
+    assert line in html.unescape((out / "report.html").read_text())
+
+
 def test_rerun_removes_only_what_lenscal_wrote(photos, tmp_path, capsys):
     """Issue "Trust" 4: a re-run removes only the files the earlier run listed in its manifest."""
     import shutil

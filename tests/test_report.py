@@ -222,6 +222,20 @@ def test_numbers_come_from_evaluate_and_export(page, calib, sim):
     assert "distortion centre" in text and "image centre" in text
 
 
+def test_held_out_error_shown_or_how_to_get_it(page, calib, sim):
+    import html
+    from lenscal.evaluation import held_out_line
+    text = html.unescape(re.sub(r"<[^>]+>", "", page))
+    assert "carries no held-out error" in text and "lenscal calibrate IMAGES --output-dir DIR" in text
+    h = {"kfold": 3, "seed": 0, "method": "hmldc", "views": 6, "mean_error_px": 0.123456, "nce": 0.5,
+         "train_error_px": 0.1, "folds": [{"fold": k + 1, "test_views": [f"v{k}"], "mean_error_px": 0.12,
+                                          "nce": 0.5, "train_error_px": 0.1} for k in range(3)]}
+    with_h = dataclasses.replace(calib, diagnostics={**calib.diagnostics, "held_out": h})
+    text = html.unescape(make_report(with_h, sim.train))
+    assert held_out_line(h) in text and "mean error 0.1235 px, NCE 0.500 (training 0.1000 px)" in text
+    assert "carries no held-out error" not in text
+
+
 def test_uncertainty_is_on_the_models_scale(calib):
     """hmldc stores its standard deviations on the model's own scale (``scale_px``); the report
     shows them as they are, and re-expresses older files that give only ``scale_during_fit``."""

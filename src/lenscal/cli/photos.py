@@ -11,6 +11,7 @@ from pathlib import Path
 
 from ..errors import EstimationError, InputError, LenscalError
 from ..evaluation.coverage import coverage_advice, image_coverage
+from ..evaluation.crossval import held_out_line, held_out_summary
 from .common import OUTPUT_DIR_FILES, check_output_dir, fit_options
 from .images import undistort_files
 
@@ -158,6 +159,9 @@ def run_output_dir(args, obs, failures, calib) -> int:
         os.umask(umask)
         os.chmod(tmp, 0o777 & ~umask)  # mkdtemp makes it 0700: give it the mode mkdir would
         save_observations(obs, tmp / "observations.json")
+        # held-out error: in model.json's diagnostics, where the summary and the report read it
+        cv, cv_why = _held_out(obs, args.method, fit_options(args), args.kfold)
+        calib.diagnostics["held_out"] = held_out_summary(cv, skipped=cv_why)
         save_model(calib, tmp / "model.json")
         # undistorted photos (every readable image of the right size, boards found or not)
         (tmp / "undistorted").mkdir()
@@ -173,8 +177,6 @@ def run_output_dir(args, obs, failures, calib) -> int:
             conv_ros, _ = best_conversion(calib, "ros", conversions=table)
             write_export(calib, "opencv", tmp / "opencv.yaml", conversion=conv)
             write_export(calib, "ros", tmp / "ros.yaml", conversion=conv_ros)
-        # held-out error
-        cv, cv_why = _held_out(obs, args.method, fit_options(args), args.kfold)
         # report
         report_note = "--no-report" if getattr(args, "no_report", False) else None
         if report_note is None:
@@ -209,13 +211,7 @@ def run_output_dir(args, obs, failures, calib) -> int:
     if te is not None:
         p(f"reprojection error ({args.method}, training views): RMS {te['rms_px']:.4f} px, "
           f"mean {te['mean_px']:.4f} px, max {te['max_px']:.4f} px")
-    if cv is not None:
-        m = cv["mean"]
-        nce = f", NCE {m['test_nce']:.3f}" if m.get("test_nce") is not None else ""
-        p(f"held-out ({len(cv['folds'])}-fold cross-validation, views never used to fit): mean error "
-          f"{m['test_e_d_px']:.4f} px{nce} (training {m['train_e_d_px']:.4f} px)")
-    else:
-        p(f"held-out error: {cv_why}")
+    p(held_out_line(calib.diagnostics["held_out"]))
     if conv is not None:
         p("OpenCV export (opencv.yaml): conversion error " + conv.describe())
         p("ROS export (ros.yaml, " + ROS_MODELS[conv_ros.n if conv_ros.n != 4 else 5] + "): conversion error "

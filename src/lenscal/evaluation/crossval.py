@@ -13,7 +13,7 @@ from ..observations import Observations
 from .metrics import evaluate
 from .truth import as_truth, check_truth
 
-__all__ = ["split_views", "cross_validate"]
+__all__ = ["split_views", "cross_validate", "held_out_summary", "held_out_line"]
 
 
 def split_views(obs: Observations, *, kfold=None, test=None, seed=0) -> list:
@@ -122,3 +122,38 @@ def cross_validate(obs: Observations, method, *, kfold=4, seed=0, test=None, tru
         vals = [r[key] for r in rows if r.get(key) is not None]
         mean[key] = float(np.mean(vals)) if vals else None
     return jsonable({"method": name, "options": options, "folds": folds, "rows": rows, "mean": mean})
+
+
+HELD_OUT_ABOUT = ("k-fold cross-validation over the views: each fold calibrated without its test views, which are "
+                  "then posed by PnP and re-projected; error = mean distance observed <-> re-projected corner "
+                  "(e_d, px) of the views never used to fit, averaged over the folds")
+
+
+def held_out_summary(cv: dict | None, *, kfold=None, seed=0, skipped: str | None = None) -> dict:
+    """The held-out error of a calibration as model.json's ``diagnostics.held_out`` (one place for
+    the CLI summary and the report to read): from :func:`cross_validate`'s result ``cv``, the
+    mean held-out e_d (``mean_error_px``), NCE, the same folds' training e_d and per fold the test
+    views and their numbers; or ``{"skipped": reason}`` when none was computed."""
+    if cv is None:
+        return {"skipped": skipped or "not computed"}
+    m = cv["mean"]
+    return jsonable({
+        "kfold": len(cv["folds"]) if kfold is None else int(kfold), "seed": seed, "method": cv["method"],
+        "views": sum(len(f["test_views"]) for f in cv["folds"]),
+        "mean_error_px": m.get("test_e_d_px"), "nce": m.get("test_nce"), "train_error_px": m.get("train_e_d_px"),
+        "folds": [{"fold": r["fold"], "test_views": f["test_views"], "mean_error_px": r.get("test_e_d_px"),
+                   "nce": r.get("test_nce"), "train_error_px": r.get("train_e_d_px")}
+                  for f, r in zip(cv["folds"], cv["rows"])],
+        "about": HELD_OUT_ABOUT})
+
+
+def held_out_line(held_out: dict | None) -> str:
+    """One line of :func:`held_out_summary`'s numbers, as the CLI prints it and the report quotes it."""
+    h = held_out if isinstance(held_out, dict) else {}
+    err = h.get("mean_error_px")
+    if not isinstance(err, (int, float)):
+        return f"held-out error: {h.get('skipped', 'not computed')}"
+    nce = f", NCE {h['nce']:.3f}" if isinstance(h.get("nce"), (int, float)) else ""
+    train = f" (training {h['train_error_px']:.4f} px)" if isinstance(h.get("train_error_px"), (int, float)) else ""
+    return (f"held-out ({h.get('kfold', len(h.get('folds', [])))}-fold cross-validation, views never used to fit): "
+            f"mean error {err:.4f} px{nce}{train}")

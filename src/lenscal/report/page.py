@@ -334,9 +334,34 @@ def _section_metrics(c):
     if c.test is None:
         out += _note("No test observations were given: every number here is measured on the data the model was "
                      "fitted to.")
+    out += _held_out_block(c)
     if c.truth is not None:
         out += _truth_block(c)
     return out
+
+
+def _held_out_block(c):
+    """The held-out error the CLI printed (model.json's diagnostics.held_out), or how to get one."""
+    from ..evaluation.crossval import held_out_line
+    h = c.diag.get("held_out")
+    out = "<h3>Held-out error (cross-validation)</h3>"
+    if not isinstance(h, dict) or not _isnum(h.get("mean_error_px")):
+        why = h.get("skipped") if isinstance(h, dict) else None
+        return out + _note((f"No held-out error: {_esc(why)}. " if why else "The model carries no held-out error. ")
+                           + "<code>lenscal calibrate IMAGES --output-dir DIR</code> measures it by 5-fold "
+                           "cross-validation over the views (<code>--kfold K</code>) and stores it in model.json "
+                           "(<code>diagnostics.held_out</code>); <code>lenscal report --test FILE</code> evaluates "
+                           "the model on views of your own that it was not fitted to.")
+    c.facts["held_out"] = h
+    rows = [[str(f.get("fold")), _esc(", ".join(f.get("test_views", [])[:8])
+                                      + (", ..." if len(f.get("test_views", [])) > 8 else "")),
+             _f(f.get("mean_error_px"), ".4f"), _f(f.get("nce"), ".3f"), _f(f.get("train_error_px"), ".4f")]
+            for f in h.get("folds", [])]
+    rows.append(["<b>mean</b>", "", f"<b>{_f(h['mean_error_px'], '.4f')}</b>", _f(h.get("nce"), ".3f"),
+                 _f(h.get("train_error_px"), ".4f")])
+    out += _note("<b>" + _esc(held_out_line(h)) + "</b> (as <code>lenscal calibrate</code> printed it). "
+                 + _esc(h.get("about", "")) + ".")
+    return out + _table(["fold", "held-out views", "held-out error px", "NCE", "training error px"], rows, left=(0, 1))
 
 
 def _truth_block(c):
@@ -449,6 +474,10 @@ def _section_summary(c):
         tiles.append(_tile(_f(_get(m_test, "e_d", "rms_px") or _rms(_stack(c.res_test)[1]), ".3g", "px"),
                            "test reprojection RMS"))
         last = m_test
+    from ..evaluation.crossval import held_out_line
+    h = c.facts.get("held_out")
+    if h:
+        tiles.append(_tile(_f(h["mean_error_px"], ".4f", "px"), f"held-out error ({h.get('kfold', '?')}-fold CV)"))
     label = "test" if c.test is not None else "train"
     tiles.append(_tile(_f(_get(last, "nce", "mean"), ".3g"), f"{label} NCE"))
     tiles.append(_tile(_f(_get(last, "straightness", "rms_px"), ".3g", "px"), f"{label} straightness RMS"))
@@ -469,6 +498,7 @@ def _section_summary(c):
             ["training views", f"{len(c.obs)} ({sum(v.count for v in c.obs.views)} corners)"],
             ["test views", f"{len(c.test)} ({sum(v.count for v in c.test.views)} corners)" if c.test is not None
              else "none"],
+            ["held-out error", _esc(held_out_line(h)) if h else '<a href="#metrics">none in the model</a>'],
             ["truth", "given" if c.truth is not None else "none"],
             ["distortion model", _esc(repr(c.model))]]
     fit = c.diag.get("distortion_fit") if isinstance(c.diag.get("distortion_fit"), dict) else {}
