@@ -196,6 +196,18 @@ def test_no_external_resources(page):
     assert not re.search(r"(https?:)?//[a-z0-9]", without_data, re.I), "an external address is in the page"
 
 
+def test_page_reflows_on_a_narrow_screen(page):
+    """Issue 11.6, readable at 400 px (static half; the browser half is below): the viewport meta,
+    every table in a wrapper that scrolls sideways, images scaled to the width, no fixed width."""
+    p = _parse(page)
+    assert 'name="viewport" content="width=device-width' in page
+    css = "".join(p.styles)
+    assert re.search(r"\.tw\{[^}]*max-width:100%;overflow-x:auto", css)
+    assert re.search(r"figure img\{[^}]*max-width:100%;height:auto", css)
+    assert not re.search(r"(?<![-\w])width:\s*\d{3,}px", css), "a fixed width wider than a phone"
+    assert page.count("<table") == page.count('<div class="tw"><table'), "a table outside its scroll wrapper"
+
+
 def test_page_size(page):
     assert len(page.encode()) < 3_000_000
 
@@ -432,6 +444,44 @@ def _run_chromium(exe, profile, *args):
     r = subprocess.run(cmd, capture_output=True, text=True, timeout=180)
     assert r.returncode == 0, f"chromium failed ({r.returncode}): {r.stderr[-2000:]}"
     return r.stdout
+
+
+_NARROW_SCRIPT = """<script>
+function check() {
+  var f = document.getElementById("f"), d = f.contentDocument, win = f.contentWindow;
+  var W = d.documentElement.clientWidth, bad = [], all = d.querySelectorAll("body *");
+  for (var i = 0; i < all.length; i++) {
+    var r = all[i].getBoundingClientRect(), p = all[i].parentElement, inside = false;
+    if (!(r.width > 0 && r.right > W + 2)) continue;
+    for (; p && p !== d.body; p = p.parentElement) {
+      var o = win.getComputedStyle(p).overflowX;
+      if (o == "auto" || o == "scroll") { inside = true; break; }
+    }
+    if (!inside) bad.push(all[i].tagName + "." + all[i].className);
+  }
+  var out = document.createElement("pre");
+  out.textContent = "LENSCAL-NARROW width=" + W + " scroll=" + d.documentElement.scrollWidth + " bad=" +
+                    bad.slice(0, 10).join(",") + " END";
+  document.body.appendChild(out);
+}
+</script>"""
+
+
+def test_page_fits_400px_in_chromium(page, tmp_path):
+    """At 400 px nothing sticks out sideways except inside the tables' scroll wrappers. Headless
+    Chromium keeps its window at least 500 px wide, so the page is shown in a 400 px iframe."""
+    import html
+    exe = _chromium()
+    if exe is None:
+        pytest.skip("no chromium binary found (Debian: apt-get install chromium)")
+    harness = tmp_path / "narrow.html"
+    harness.write_text(f'<!DOCTYPE html><html><head><meta charset="utf-8">{_NARROW_SCRIPT}</head><body style="margin:0">'
+                       f'<iframe id="f" style="width:400px;height:1500px;border:0" onload="check()" '
+                       f'srcdoc="{html.escape(page, quote=True)}"></iframe></body></html>', encoding="utf-8")
+    dom = _run_chromium(exe, tmp_path / "profile", "--window-size=800,1500", "--dump-dom", harness.as_uri())
+    m = re.search(r"LENSCAL-NARROW width=(\d+) scroll=(\d+) bad=([^ ]*) END", dom)
+    assert m, f"the check script did not run; DOM ends: {dom[-300:]!r}"
+    assert int(m.group(1)) == 400 and int(m.group(2)) <= 402 and m.group(3) == "", m.group(0)
 
 
 def test_page_renders_in_chromium(page, tmp_path):

@@ -31,14 +31,15 @@ def _ordinal(n: int) -> str:
 
 def _table(header, rows, *, left=(0,), cls="") -> str:
     """HTML table; cells are pre-formatted HTML (escape text before). Columns ``left`` are
-    left-aligned (text), the others right-aligned (numbers). ``header`` None = no header row."""
+    left-aligned (text), the others right-aligned (numbers). ``header`` None = no header row. The table
+    is wrapped in a ``div.tw`` that scrolls sideways when the screen is narrower than the table."""
     def cell(tag, i, c):
         return f'<{tag} class="l">{c}</{tag}>' if i in left else f"<{tag}>{c}</{tag}>"
     head = "" if header is None else \
         "<thead><tr>" + "".join(cell("th", i, h) for i, h in enumerate(header)) + "</tr></thead>"
     body = "".join("<tr>" + "".join(cell("td", i, c) for i, c in enumerate(r)) + "</tr>" for r in rows)
     c = f' class="{cls}"' if cls else ""
-    return f"<table{c}>{head}<tbody>{body}</tbody></table>"
+    return f'<div class="tw"><table{c}>{head}<tbody>{body}</tbody></table></div>'  # .tw scrolls on a narrow screen
 
 
 def _note(text, kind="note") -> str:

@@ -98,11 +98,16 @@ figure{margin:10px 0 16px}figure img{max-width:100%;height:auto;border:1px solid
 figcaption{font-size:12.5px;color:#444;max-width:1000px}
 .tiles{display:flex;flex-wrap:wrap;gap:10px;margin:10px 0}
 .tile{border:1px solid #d4d7dd;border-radius:6px;padding:6px 12px;min-width:150px;background:#fafbfc}
-.tile .v{font-size:20px;font-weight:600}.tile .k{font-size:12px;color:#555}
+.tile .v{font-size:20px;font-weight:600;overflow-wrap:anywhere}.tile .k{font-size:12px;color:#555}
 .note{color:#444;font-size:13px}.warn{color:#8a4b00;background:#fff4e0;border-left:4px solid #f0a030;padding:4px 10px}
 .meta{color:#555;font-size:13px}.bad{color:#b00000;font-weight:600}
-.scroll{max-height:520px;overflow:auto;display:inline-block;border:1px solid #e2e4e8}
+.scroll{max-height:520px;overflow:auto;width:fit-content;max-width:100%;border:1px solid #e2e4e8}
 .scroll table{margin:0}
+*,*::before,*::after{box-sizing:border-box}
+.tw{max-width:100%;overflow-x:auto;margin:8px 0 12px}.tw table{margin:0}.scroll .tw{overflow:visible;margin:0}
+h1,h2,h3,p,figcaption,nav{overflow-wrap:anywhere}
+@media (max-width:640px){main{padding:10px 10px 40px}h1{font-size:20px}.tile{min-width:0;flex:1 1 120px}
+th,td{padding:3px 5px}}
 """
 
 
