@@ -403,3 +403,18 @@ def test_saved_file_mode_is_that_of_a_normal_file(obs, tmp_path):
 def test_save_into_missing_folder(obs, tmp_path):
     with pytest.raises(InputError, match="does not exist"):
         save_observations(obs, tmp_path / "nope" / "obs.json")
+
+
+def test_corners_read_in_bulk_as_one_by_one():
+    """Issue 11.6: the corners of a view are read as whole arrays (a 50 MB file in seconds); the
+    result is the corner-by-corner parse's, nulls, integers and exact floats included."""
+    from lenscal.observations import _corners_array, _parse_corners_one_by_one
+    rng = np.random.default_rng(0)
+    raw = [[float(u), float(v)] for u, v in rng.uniform(-1, 700, (300, 2))]
+    raw[3], raw[10], raw[299] = None, [5, 7], None
+    raw[11] = [0.1 + 0.2, 1e-300]
+    fast = _corners_array(raw, len(raw))
+    assert fast is not None
+    np.testing.assert_array_equal(fast, _parse_corners_one_by_one(raw, "v", len(raw)))
+    for bad in ([True, 1.0], ["3", 4], [None, 1], [1, 2, 3], 7, [float("nan"), 1], [10 ** 400, 1], {"u": 1}):
+        assert _corners_array(raw[:5] + [bad], 6) is None  # the one-by-one parse names it

@@ -28,6 +28,7 @@ import cv2
 import numpy as np
 
 from ._io import dumps, write_atomic
+from ._runtime import stage
 from .calibration import Calibration
 from .models import KannalaBrandtModel, OpenCVModel
 from .errors import EstimationError, InputError
@@ -186,16 +187,36 @@ def _undistort_cv(m, q, ideal, tol):
     return x, conv
 
 
-def _measure(calib, m, size, tol=1e-6, ideal=None, hull=None):
+class _Shared:
+    """What every conversion of one calibration measures against, computed once: the boards'
+    hull, every pixel of the image, its ideal position U(q) and whether it is inside the hull."""
+
+    def __init__(self, calib):
+        self.calib = calib
+        self._hull = self._pixels = None
+
+    @property
+    def hull(self):
+        if self._hull is None:
+            self._hull = (boards_region(self.calib),)
+        return self._hull[0]
+
+    def pixels(self, size):
+        if self._pixels is None:
+            from .evaluation.field import inside_polygon
+            q = _pixel_grid(size)
+            ideal = self.calib.undistort(q)
+            self._pixels = (q, ideal, inside_polygon(q, self.hull) if self.hull is not None else None)
+        return self._pixels
+
+
+def _measure(calib, m, size, tol=1e-6, shared=None):
     """Conversion errors of OpenCV model ``m`` against ``calib`` at every pixel ``q`` of the image
-    (and of the boards' ``hull``): distorted image ``|D_cv(U(q)) - q|`` (both closed form); ideal
+    (and of the boards' hull): distorted image ``|D_cv(U(q)) - q|`` (both closed form); ideal
     image ``|U_cv(q) - U(q)|`` with ``U_cv`` as users will compute it (:func:`_undistort_cv`).
     Pixels where the calibration's model is undefined (beyond its field of view) are left out."""
-    from .evaluation.field import inside_polygon
-    q = _pixel_grid(size)
-    ideal = calib.undistort(q) if ideal is None else ideal
+    q, ideal, in_hull = (shared or _Shared(calib)).pixels(size)
     ok = np.all(np.isfinite(ideal), axis=1)
-    in_hull = inside_polygon(q, hull) if hull is not None else None
     q, ideal = q[ok], ideal[ok]
     if not len(q):
         raise EstimationError("the calibration's model cannot undistort any pixel of the image")
@@ -249,10 +270,10 @@ def convert_to_opencv(calib: Calibration, *, coefficients=None, grid_step=8.0, m
     # poles, the fisheye's edge and unsolvable pixels are handled as non-finite values (left out and
     # counted), never as numpy warnings reaching the user
     with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
-        return _convert(calib, coefficients, grid_step, max_iter, region)
+        return _convert(calib, coefficients, grid_step, max_iter, region, _Shared(calib))
 
 
-def _convert(calib, coefficients, grid_step, max_iter, region) -> OpenCVConversion:
+def _convert(calib, coefficients, grid_step, max_iter, region, shared) -> OpenCVConversion:
     K = _camera_matrix(calib)
     size = tuple(int(v) for v in calib.image_size)
     src = calib.distortion
@@ -265,7 +286,7 @@ def _convert(calib, coefficients, grid_step, max_iter, region) -> OpenCVConversi
         raise InputError(f"`grid_step` must be a positive number of pixels, got {grid_step!r}")
     if region not in ("auto", "boards", "image"):
         raise InputError(f"`region` must be 'auto', 'boards' or 'image', got {region!r}")
-    hull = boards_region(calib)
+    hull = shared.hull
     if region == "boards" and hull is None:
         raise InputError("the calibration holds no training poses: the boards' region is unknown (use region='image')")
     fit_region = "boards" if (region == "boards" or (region == "auto" and hull is not None)) else "image"
@@ -281,7 +302,7 @@ def _convert(calib, coefficients, grid_step, max_iter, region) -> OpenCVConversi
             exact = not np.any(full[n:])
             m = OpenCVModel(full[:n], centre=centre, scale=scale, n=n)
         if exact:
-            e = _measure(calib, m, size, hull=hull) if hull is not None else None
+            e = _measure(calib, m, size, shared=shared) if hull is not None else None
             return OpenCVConversion(m, K.copy(), size, 0.0, 0.0, 0.0, True, size[0] * size[1],
                                     board_rms_px=0.0 if e else None, board_max_px=0.0 if e else None,
                                     board_pixels=e["board_pixels"] if e else 0, region=fit_region)
@@ -300,7 +321,6 @@ def _convert(calib, coefficients, grid_step, max_iter, region) -> OpenCVConversi
     q_d, q_p = q_d[ok], q_p[ok]
     template = _template(n, centre, scale)
     lin = fit_closed_form(q_d, q_p, template)
-    ideal = None
     if n != "fisheye" and n > 5:
         # at zero coefficients the k4..k6 columns are minus the k1, k2, k3 ones: fold them in, which
         # gives the exact least-squares model with k4 = k5 = k6 = 0
@@ -328,7 +348,7 @@ def _convert(calib, coefficients, grid_step, max_iter, region) -> OpenCVConversi
                "message": res.message, "start": "linear"}
     d = np.hypot(*(chosen.forward(q_p) - q_d).T)
     fit.update(grid_step_px=float(grid_step), fit_points=int(len(q_d)), fit_rms_px=float(np.sqrt(np.mean(d * d))))
-    e = _measure(calib, chosen, size, ideal=ideal, hull=hull)
+    e = _measure(calib, chosen, size, shared=shared)
     return OpenCVConversion(chosen, K.copy(), size, e["rms"], e["max"], e["max_ideal"], False, e["pixels"],
                             e["unsolved"], fit, e["board_rms"], e["board_max"], e["board_pixels"], fit_region)
 
@@ -356,15 +376,22 @@ def best_conversion(calib: Calibration, fmt: str = "opencv", *, conversions=None
     if fmt not in EXPORT_CANDIDATES:
         raise InputError(f"no OpenCV conversion for the {fmt!r} format")
     table = {} if conversions is None else conversions
-    for n in EXPORT_CANDIDATES[fmt]:
-        if n not in table:
+    shared = _Shared(calib)
+    todo = [n for n in EXPORT_CANDIDATES[fmt] if n not in table]
+    with stage("exports: OpenCV models fitted", total=2 * len(todo), unit="fit") as bar:
+        for n in todo:
             fits, errors = [], []
             for region in ("auto", "image"):
+                bar.set_postfix_str(f"{n} coefficients, {region}" if n != "fisheye" else f"fisheye, {region}",
+                                    refresh=False)
                 try:
-                    fits.append(convert_to_opencv(calib, coefficients=n, region=region))
+                    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):  # as convert_to_opencv
+                        fits.append(_convert(calib, n, 8.0, 200, region, shared))
                 except EstimationError as e:
                     errors.append(str(e))
+                bar.update(1)
                 if fits and fits[0].region == "image":  # no boards' hull: one fit is all there is
+                    bar.update(1)
                     break
             table[n] = _preferred(fits) if fits else errors[0]
     ok = [table[n] for n in EXPORT_CANDIDATES[fmt] if isinstance(table[n], OpenCVConversion)]

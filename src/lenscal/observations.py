@@ -6,6 +6,7 @@ Pixel (0, 0) is the centre of the top-left pixel; image size is ``(width, height
 """
 from __future__ import annotations
 
+import itertools
 from dataclasses import dataclass, field, replace
 
 import numpy as np
@@ -180,6 +181,30 @@ def _parse_corners(raw, name, n):
         raise InputError(f"`corners` of view {name!r} must be a list, got {type(raw).__name__}")
     if len(raw) != n:
         raise InputError(f"`corners` of view {name!r} has {len(raw)} entries, expected {n} (rows*cols)")
+    out = _corners_array(raw, n)
+    return out if out is not None else _parse_corners_one_by_one(raw, name, n)
+
+
+def _corners_array(raw, n):
+    """The (n, 2) array of ``raw`` (JSON ``[u, v]`` pairs of finite numbers, or null) in a few
+    array operations; None when anything is off (the corner-by-corner parse then names it)."""
+    missing = np.fromiter((p is None for p in raw), bool, count=n)
+    pairs = [p for p in raw if p is not None] if missing.any() else raw
+    try:
+        if not all(type(p) is list for p in pairs) or not set(map(type, itertools.chain.from_iterable(pairs))) <= {
+                int, float}:
+            return None
+        uv = np.array(pairs, dtype=float)
+    except (TypeError, ValueError, OverflowError):
+        return None
+    if uv.shape != (len(pairs), 2) or not np.isfinite(uv).all():
+        return None
+    out = np.full((n, 2), np.nan)
+    out[~missing] = uv
+    return out
+
+
+def _parse_corners_one_by_one(raw, name, n):
     out = np.full((n, 2), np.nan)
     for i, p in enumerate(raw):
         if p is None:

@@ -9,6 +9,7 @@ from __future__ import annotations
 import sys
 import traceback
 
+from .._runtime import show_progress
 from ..errors import EstimationError, InputError, LenscalError
 from . import calibrate, evaluate, experiment, images, points, report
 from .common import Parser, check_output_files
@@ -45,7 +46,8 @@ def main(argv=None) -> int:
         if not getattr(args, "run", None):
             raise InputError("give a command (see `lenscal --help`)")
         check_output_files(args)
-        return int(args.run(args) or 0)
+        with show_progress(not getattr(args, "no_progress", False)):  # the library's long stages, on stderr
+            return int(args.run(args) or 0)
     except InputError as e:
         _fail(e, debug)
         return 2

@@ -41,4 +41,5 @@ def register_cli(subparsers) -> None:
     p.add_argument("--images", metavar="DIR", help="folder of the calibration images: one or two are shown undistorted")
     p.add_argument("--title", help="page title")
     p.add_argument("--output", required=True, metavar="FILE", help="HTML file to write")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
     p.set_defaults(run=_cmd_report)

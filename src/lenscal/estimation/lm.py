@@ -35,6 +35,7 @@ import scipy.linalg
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
+from .._runtime import staged, step
 from ..errors import InputError
 
 __all__ = ["LMResult", "levenberg_marquardt", "batched_levenberg_marquardt", "LOSSES", "robust_loss",
@@ -239,6 +240,7 @@ def _dnorm(dx, D):
     return float(np.sqrt(dx @ (D * dx)))
 
 
+@staged("fitting", unit="iteration")  # shown (by the CLI) only for a long fit outside any other stage
 def levenberg_marquardt(residual, x0, *, loss="linear", f_scale=1.0, loss_group=1, max_iter=100,
                         ftol=1e-12, xtol=1e-12, gtol=1e-10, atol=0.0, lambda0=1e-4, linear_solver=None,
                         callback=None, trace=None, return_normal=True, secant=False,
@@ -305,6 +307,7 @@ def levenberg_marquardt(residual, x0, *, loss="linear", f_scale=1.0, loss_group=
     status, message = "max_iter", f"stopped after max_iter={max_iter} iterations"
     nit = 0
     for nit in range(1, max_iter + 1):
+        step(f"cost {cost:.6g}")
         if atol > 0 and np.max(np.abs(r), initial=0.0) <= atol:
             status, message, nit = "atol", f"every residual below atol={atol:g}", nit - 1
             break

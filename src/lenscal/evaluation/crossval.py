@@ -7,6 +7,7 @@ import time
 import numpy as np
 
 from .._io import jsonable
+from .._runtime import stage
 from ..errors import EstimationError, InputError
 from ..methods import check_method_options, resolve_method
 from ..observations import Observations
@@ -75,6 +76,14 @@ def _flat(metrics):
     return row
 
 
+def _row(k, tr, te, secs, m_train, m_test):
+    row = {"fold": k + 1, "n_train": len(tr), "n_test": len(te), "seconds": secs}
+    for side, m in (("train", m_train), ("test", m_test)):
+        for key, val in _flat(m).items():
+            row[f"{side}_{key}"] = val
+    return row
+
+
 def cross_validate(obs: Observations, method, *, kfold=4, seed=0, test=None, truth=None, **options) -> dict:
     """Calibrate on the training views of each split of ``obs`` and evaluate on both sets, as the
     paper's Table 1 (training error vs testing error).
@@ -99,22 +108,20 @@ def cross_validate(obs: Observations, method, *, kfold=4, seed=0, test=None, tru
     if t is not None:
         check_truth(t, obs)
     folds, rows = [], []
-    for k, (tr, te) in enumerate(splits):
-        t0 = time.perf_counter()
-        try:
-            calib = fn(tr, **options)
-        except EstimationError as e:
-            raise EstimationError(f"fold {k + 1} of {len(splits)} trains {name} on {len(tr)} views: {e}") from None
-        secs = time.perf_counter() - t0
-        m_train = evaluate(calib, tr, truth=t, train=tr)
-        m_test = evaluate(calib, te, truth=t, train=tr)
-        folds.append({"fold": k + 1, "train_views": tr.names, "test_views": te.names, "seconds": secs,
-                      "train": m_train, "test": m_test})
-        row = {"fold": k + 1, "n_train": len(tr), "n_test": len(te), "seconds": secs}
-        for side, m in (("train", m_train), ("test", m_test)):
-            for key, val in _flat(m).items():
-                row[f"{side}_{key}"] = val
-        rows.append(row)
+    with stage(f"cross-validation ({len(splits)} folds)", total=len(splits), unit="fold") as bar:
+        for k, (tr, te) in enumerate(splits):
+            t0 = time.perf_counter()
+            try:
+                calib = fn(tr, **options)
+            except EstimationError as e:
+                raise EstimationError(f"fold {k + 1} of {len(splits)} trains {name} on {len(tr)} views: {e}") from None
+            secs = time.perf_counter() - t0
+            m_train = evaluate(calib, tr, truth=t, train=tr)
+            m_test = evaluate(calib, te, truth=t, train=tr)
+            bar.update(1)
+            folds.append({"fold": k + 1, "train_views": tr.names, "test_views": te.names, "seconds": secs,
+                          "train": m_train, "test": m_test})
+            rows.append(_row(k, tr, te, secs, m_train, m_test))
     mean = {}
     for key in rows[0]:
         if key == "fold":

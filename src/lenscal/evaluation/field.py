@@ -72,9 +72,11 @@ def inside_polygon(points, polygon):
     """Points (N, 2) inside (or on) the convex, counter-clockwise ``polygon`` (M, 2)."""
     a = np.asarray(polygon, float)
     e = np.roll(a, -1, axis=0) - a  # edges
-    rel = np.asarray(points, float)[:, None, :] - a[None]
-    cross = e[None, :, 0] * rel[..., 1] - e[None, :, 1] * rel[..., 0]
-    return np.all(cross >= -1e-9, axis=1)
+    p = np.asarray(points, float).reshape(-1, 2)
+    inside = np.ones(len(p), bool)
+    for (ax, ay), (ex, ey) in zip(a, e):  # edge by edge: memory O(N), not O(N M) (every pixel of an image)
+        inside &= ex * (p[:, 1] - ay) - ey * (p[:, 0] - ax) >= -1e-9
+    return inside
 
 
 def training_corners_from_poses(calib):

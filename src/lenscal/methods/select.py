@@ -42,6 +42,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from .._runtime import staged, step
 from ..errors import EstimationError
 from ..models import make_model
 from ..models.one_to_one import OneToOne, check_one_to_one
@@ -359,6 +360,7 @@ def fit_from_anchor(obs, family, config, anchor, *, scale="auto", **refine_optio
     return refine(obs, m0, anchor.K, anchor.rvecs, anchor.tvecs, **refine_options)
 
 
+@staged("choosing the model", unit="fit")  # silent unless the caller (the CLI) shows progress
 def select_model(obs, *, scale="auto", refine_options=None, families=("polynomial", "rational", "fisheye"),
                  base=None) -> Selection:
     """Choose and fit the distortion model of ``obs`` (see the module docstring).
@@ -385,6 +387,7 @@ def select_model(obs, *, scale="auto", refine_options=None, families=("polynomia
     table = {}
 
     def fit(family, config, start=None):
+        step(describe(family, config))
         if start is None:
             rf, _ = fit_full(obs, model_template(obs, family, config, scale), **refine_options)
         else:

@@ -61,6 +61,10 @@ def screen_views(obs) -> tuple[Observations, dict]:
     spread = _spread(obs)
     C = obs.corners()
     ok = np.all(np.isfinite(C), axis=2)
+    # a duplicate's corners are within the tolerance of its twin's, so are their means: only views
+    # with as many corners and means that close are compared corner by corner (750 views: 0.1 s, not 8)
+    count = ok.sum(1)
+    mean = np.where(ok[..., None], C, 0.0).sum(1) / np.maximum(count, 1)[:, None]
     dropped, kept = {}, []
     for j, v in enumerate(obs.views):
         s_along, s_across = spread[j]
@@ -71,8 +75,10 @@ def screen_views(obs) -> tuple[Observations, dict]:
             dropped[v.name] = (f"its {v.count} corners lie on one line (spread across it {s_across:.3g} px): "
                                f"no homography")
             continue
-        if kept:
-            k = np.array(kept)
+        k = np.array(kept, dtype=int)
+        k = k[(count[k] == count[j]) & np.all(np.abs(mean[k] - mean[j]) <= 1.001 * DUPLICATE_TOLERANCE * diag,
+                                                      axis=1)]
+        if k.size:
             same = np.all(ok[k] == ok[j], axis=1)
             d = np.where(ok[j][None, :, None], np.abs(C[k] - C[j]), 0.0).max(axis=(1, 2))
             twin = np.flatnonzero(same & (d <= DUPLICATE_TOLERANCE * diag))

@@ -8,6 +8,7 @@ from pathlib import Path
 import numpy as np
 
 from .._io import write_atomic
+from .._runtime import stage
 from ..calibration import Calibration
 from ..errors import EstimationError, InputError, LenscalError
 from ..models import OpenCVModel, PolynomialModel
@@ -543,22 +544,43 @@ def make_report(calib: Calibration, obs: Observations, *, test: Observations | N
     obs_all = obs
     if set_aside.any():  # the corners the fit set aside: listed and marked, not in the metrics
         obs = without(obs, set_aside)
-    c = _Ctx(calib, obs, test, t)
-    c.outliers = [(v.name, int(k), v.corners[k]) for v, row in zip(obs_all.views, set_aside) for k in np.flatnonzero(row)]
-    if calib.poses:
-        unknown = [n for n in obs.names if n not in calib.poses]
-        if unknown:
-            c.warnings.append(f"{len(unknown)} of {len(obs)} views of the observations are not among the model's "
-                              f"training views (e.g. {unknown[0]!r}): are these the observations it was "
-                              "calibrated on?")
-    sec = {"coverage": _section_coverage(c), "residuals": _section_residuals(c),
-           "distortion": _section_distortion(c), "views": _section_views(c), "metrics": _section_metrics(c),
-           "parameters": _section_parameters(c), "exports": _section_exports(c, conversions),
-           "model": _section_model(c)}
-    if images is not None:
-        sec["images"] = _images_section(calib, paths, img_notes, (("train", obs), ("test", test)))
-    sec["summary"] = _section_summary(c)  # last: it shows what the others found
+    with stage("report", total=len(SECTIONS) + 1, unit="section") as bar:
+        bar.set_postfix_str("metrics and residuals", refresh=False)
+        c = _Ctx(calib, obs, test, t)
+        c.outliers = [(v.name, int(k), v.corners[k]) for v, row in zip(obs_all.views, set_aside)
+                      for k in np.flatnonzero(row)]
+        if calib.poses:
+            unknown = [n for n in obs.names if n not in calib.poses]
+            if unknown:
+                c.warnings.append(f"{len(unknown)} of {len(obs)} views of the observations are not among the "
+                                  f"model's training views (e.g. {unknown[0]!r}): are these the observations it "
+                                  "was calibrated on?")
+        bar.update(1)
+        sec = _sections(c, bar, conversions, images, paths, img_notes, test)
+    return _page(c, sec, title, sources)
 
+
+def _sections(c, bar, conversions, images, paths, img_notes, test):
+    """The sections' HTML by id, each a step of the ``bar``; the summary last (it shows what the
+    others found)."""
+    calib, obs = c.calib, c.obs
+    builders = {"coverage": _section_coverage, "residuals": _section_residuals, "distortion": _section_distortion,
+                "views": _section_views, "metrics": _section_metrics, "parameters": _section_parameters,
+                "exports": lambda c: _section_exports(c, conversions), "model": _section_model}
+    if images is not None:
+        builders["images"] = lambda c: _images_section(calib, paths, img_notes, (("train", obs), ("test", test)))
+    builders["summary"] = _section_summary  # last: it shows what the others found
+    bar.total = len(builders) + 1
+    sec = {}
+    for key, build in builders.items():
+        bar.set_postfix_str(key, refresh=False)
+        sec[key] = build(c)
+        bar.update(1)
+    return sec
+
+
+def _page(c, sec, title, sources):
+    """The whole document around the sections."""
     from lenscal import __version__
     title = title or "lenscal calibration report"
     present = [(k, v) for k, v in SECTIONS if k in sec]
