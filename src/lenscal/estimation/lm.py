@@ -39,7 +39,7 @@ from .._runtime import staged, step
 from ..errors import InputError
 
 __all__ = ["LMResult", "levenberg_marquardt", "batched_levenberg_marquardt", "LOSSES", "robust_loss",
-           "solve_normal", "BlockJacobian", "add_dense_rows"]
+           "solve_normal", "solve_arrow", "BlockJacobian", "add_dense_rows"]
 
 LOSSES = ("linear", "huber", "cauchy")
 
@@ -169,6 +169,38 @@ def solve_normal(A, b):
         return scipy.linalg.cho_solve(c, b, check_finite=False)
     except (np.linalg.LinAlgError, ValueError):
         return None
+
+
+def solve_arrow(A, b, ng, block, *, min_size=1000):
+    """:func:`solve_normal` for an arrow-shaped ``A``: ``ng`` global unknowns first, then blocks of
+    ``block`` unknowns coupled only to the global ones (a calibration's views). The blocks are
+    eliminated (batched ``block``-square solves) and only the ``ng``-square Schur complement is
+    factored: O(V) work instead of the dense Cholesky's O(V^3) (750 views: 4510 unknowns). Below
+    ``min_size`` unknowns, or when the solution does not satisfy ``A x = b`` (the shape was not an
+    arrow), the dense solve."""
+    N = len(b)
+    V = (N - ng) // block
+    if N < min_size or ng + V * block != N or sp.issparse(A):
+        return solve_normal(A, b)
+    idx = np.arange(V)
+    D = A[ng:, ng:].reshape(V, block, V, block)[idx, :, idx, :]  # (V, block, block)
+    C = A[:ng, ng:].reshape(ng, V, block).transpose(1, 0, 2)    # (V, ng, block)
+    bl = b[ng:].reshape(V, block)
+    try:
+        X = np.linalg.solve(D, np.concatenate([C.transpose(0, 2, 1), bl[:, :, None]], axis=2))
+        S = A[:ng, :ng] - np.einsum("vgk,vkh->gh", C, X[:, :, :ng])
+        rhs = b[:ng] - np.einsum("vgk,vk->g", C, X[:, :, ng])
+        xg = scipy.linalg.cho_solve(scipy.linalg.cho_factor(S, check_finite=False), rhs, check_finite=False)
+    except (np.linalg.LinAlgError, ValueError):
+        return None
+    xl = X[:, :, ng] - np.einsum("vkg,g->vk", X[:, :, :ng], xg)
+    x = np.concatenate([xg, xl.ravel()])
+    if not np.all(np.isfinite(x)):
+        return None
+    scale = np.abs(A).max() * max(np.abs(x).max(), 1e-300) + np.abs(b).max()
+    if np.abs(A @ x - b).max() > 1e-6 * scale:
+        return solve_normal(A, b)
+    return x
 
 
 def _normal(J, r, w):

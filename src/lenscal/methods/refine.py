@@ -23,6 +23,7 @@ from ..estimation.pinhole import project_views, rodrigues, rotation_left_jacobia
 from ..errors import EstimationError
 from ..models import DistortionModel
 from .fit import _ExactTransfer, _schur_theta, _valley_parameterisation, centre_terms, theta_uncertainty
+from ..estimation.lm import solve_arrow
 
 __all__ = ["refine_full", "FullRefinement", "view_blocks", "ViewBlocks"]
 
@@ -203,9 +204,8 @@ class _PaddedJacobian:
         A[:ng, :ng] = B[:, :ng, :ng].sum(0)
         A[:ng, ng:] = B[:, :ng, ng:].transpose(1, 0, 2).reshape(ng, 6 * V)
         A[ng:, :ng] = A[:ng, ng:].T
-        blocks = np.zeros((V, 6, V, 6))
-        blocks[np.arange(V), :, np.arange(V), :] = B[:, ng:, ng:]
-        A[ng:, ng:] = blocks.reshape(6 * V, 6 * V)
+        at = ng + 6 * np.arange(V)[:, None] + np.arange(6)  # (V, 6): each view's pose unknowns
+        A[at[:, :, None], at[:, None, :]] = B[:, ng:, ng:]  # the block diagonal, without a (6V)^2 temporary
         g = np.concatenate([b[:, :ng].sum(0), b[:, ng:].ravel()])
         add_dense_rows(A, g, self.extra, r[M:], None if w is None else w[M:])
         return A, g
@@ -345,7 +345,8 @@ def refine_full(q_views, p_board, model: DistortionModel, K, rvecs, tvecs, *, im
         prob = _PaddedProblem(q_views, p_board, masks, model.centre)
     res = levenberg_marquardt(residual_exact if exact else residual_first_order, x0, loss=loss, f_scale=f_scale,
                               loss_group=2, max_iter=max_iter, ftol=ftol, xtol=1e-10, gtol=1e-10, atol=1e-8,
-                              lambda0=1e-6, shrink_on_reject=True)
+                              lambda0=1e-6, shrink_on_reject=True,
+                              linear_solver=lambda A, b: solve_arrow(A, b, 4 + nf, 6))  # views' poses eliminated
     Kx, theta, poses = unpack(res.x)
     rr = res.residual[:2 * N].reshape(N, 2)
     diag = {"success": res.success, "status": res.status, "message": res.message, "iterations": res.nit,

@@ -48,7 +48,7 @@ from ..models import make_model
 from ..models.one_to_one import OneToOne, check_one_to_one
 from .common import fit_full, model_template, refine
 from .fit import _valley_parameterisation, fit_closed_form
-from .refine import view_blocks
+from .refine import ViewBlocks, view_blocks
 
 __all__ = ["select_model", "fit_from_anchor", "Selection", "ladder", "neighbours", "describe", "check_support", "RICHEST", "BASE_MEMBER",
            "MIN_CV_VIEWS", "data_half_angle"]
@@ -211,11 +211,28 @@ def _prior_terms(names, x, weight):
     return A, b
 
 
+BLOCK_CORNERS = 100_000  # view_blocks over this many corners at a time: its memory is that of a chunk
+
+
+def _view_blocks(obs, rich, rf):
+    """:func:`view_blocks` of ``rich`` at ``rf``, computed over chunks of views (exact: each view's
+    block is its own), so that its Jacobians take the memory of a chunk, not of every view."""
+    qs = [v.corners for v in obs.views]
+    step = max(1, BLOCK_CORNERS // obs.board.size)
+    rv, tv = np.asarray(rf.rvecs, float), np.asarray(rf.tvecs, float)
+    parts = [view_blocks(qs[i:i + step], obs.board.object_points(), rich, rf.K, rv[i:i + step], tv[i:i + step])
+             for i in range(0, len(qs), step)]
+    if len(parts) == 1:
+        return parts[0]
+    return ViewBlocks(parts[0].names, *(np.concatenate([getattr(p, f) for p in parts])
+                                        for f in ("e", "b", "S", "n")))
+
+
 def _score_family(obs, rf, family, fold_of, n_folds, with_cv):
     """Every member of ``family``'s ladder scored at the refinement ``rf`` (a fitted member):
     returns {key: Candidate}."""
     rich = _embed(rf.model, family)
-    vb = view_blocks([v.corners for v in obs.views], obs.board.object_points(), rich, rf.K, rf.rvecs, rf.tvecs)
+    vb = _view_blocks(obs, rich, rf)
     names = vb.names
     K = rf.K
     x = np.concatenate([[K[0, 0], K[1, 1], K[0, 2], K[1, 2]], rich.theta])
