@@ -182,8 +182,8 @@ def solve_arrow(A, b, ng, block, *, min_size=1000):
     V = (N - ng) // block
     if N < min_size or ng + V * block != N or sp.issparse(A):
         return solve_normal(A, b)
-    idx = np.arange(V)
-    D = A[ng:, ng:].reshape(V, block, V, block)[idx, :, idx, :]  # (V, block, block)
+    at = ng + block * np.arange(V)[:, None] + np.arange(block)  # (V, block): each block's unknowns
+    D = A[at[:, :, None], at[:, None, :]]  # (V, block, block), gathered without copying A
     C = A[:ng, ng:].reshape(ng, V, block).transpose(1, 0, 2)    # (V, ng, block)
     bl = b[ng:].reshape(V, block)
     try:
@@ -197,7 +197,7 @@ def solve_arrow(A, b, ng, block, *, min_size=1000):
     x = np.concatenate([xg, xl.ravel()])
     if not np.all(np.isfinite(x)):
         return None
-    scale = np.abs(A).max() * max(np.abs(x).max(), 1e-300) + np.abs(b).max()
+    scale = np.abs(np.diag(A)).max() * max(np.abs(x).max(), 1e-300) + np.abs(b).max()  # |A_ij| <= max diag
     if np.abs(A @ x - b).max() > 1e-6 * scale:
         return solve_normal(A, b)
     return x
@@ -392,7 +392,9 @@ def levenberg_marquardt(residual, x0, *, loss="linear", f_scale=1.0, loss_group=
             # MINPACK's test: the actual and the predicted relative decrease both below ftol (a step
             # that gained little while the model promised more is no sign of convergence)
             small_decrease = (cost - cost_new) <= ftol * cost and predicted <= ftol * cost
-            x, J_old, g_old = x_new, J, g
+            x, g_old = x_new, g
+            J_old = J if secant else None
+            J = A = None  # the old Jacobian and normal matrix freed before the new ones are made
             r, J = residual(x, True)
             nfev += 1
             cost, w = _cost_weights(r, loss, f_scale, loss_group)
