@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import sys
+import warnings
 
 from ..report import write_report
 
@@ -20,8 +21,10 @@ def _cmd_report(args) -> int:
         truth = as_truth(str(args.truth))
     sources = {"model": args.model, "observations": args.observations, "test": args.test, "truth": args.truth,
                "images": args.images}
-    path = write_report(calib, obs, args.output, test=test, truth=truth, images=args.images, title=args.title,
-                        sources=sources)
+    with warnings.catch_warnings():  # no raw numpy warning reaches the user (as calibrate --output-dir)
+        warnings.simplefilter("ignore", RuntimeWarning)
+        path = write_report(calib, obs, args.output, test=test, truth=truth, images=args.images, title=args.title,
+                            sources=sources)
     print(f"wrote {path} ({path.stat().st_size / 1e6:.2f} MB)", file=sys.stderr)
     return 0
 

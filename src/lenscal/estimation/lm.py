@@ -272,7 +272,7 @@ def _dnorm(dx, D):
     return float(np.sqrt(dx @ (D * dx)))
 
 
-@staged("fitting", unit="iteration")  # shown (by the CLI) only for a long fit outside any other stage
+@staged("fitting (Levenberg-Marquardt)", unit="it")  # shown (by the CLI) only for a long fit outside any other stage
 def levenberg_marquardt(residual, x0, *, loss="linear", f_scale=1.0, loss_group=1, max_iter=100,
                         ftol=1e-12, xtol=1e-12, gtol=1e-10, atol=0.0, lambda0=1e-4, linear_solver=None,
                         callback=None, trace=None, return_normal=True, secant=False,
