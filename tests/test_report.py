@@ -242,7 +242,7 @@ def test_held_out_error_shown_or_how_to_get_it(page, calib, sim):
     h = {"kfold": 3, "seed": 0, "method": "hmldc", "views": 6, "mean_error_px": 0.123456, "nce": 0.5,
          "train_error_px": 0.1, "folds": [{"fold": k + 1, "test_views": [f"v{k}"], "mean_error_px": 0.12,
                                           "nce": 0.5, "train_error_px": 0.1} for k in range(3)]}
-    with_h = dataclasses.replace(calib, diagnostics={**calib.diagnostics, "held_out": h})
+    with_h = dataclasses.replace(calib, camera_matrix=None, diagnostics={**calib.diagnostics, "held_out": h})
     text = html.unescape(make_report(with_h, sim.train))
     assert held_out_line(h) in text and "mean error 0.1235 px, NCE 0.500 (training 0.1000 px)" in text
     assert "carries no held-out error" not in text
@@ -475,7 +475,8 @@ def test_page_fits_400px_in_chromium(page, tmp_path):
     if exe is None:
         pytest.skip("no chromium binary found (Debian: apt-get install chromium)")
     harness = tmp_path / "narrow.html"
-    harness.write_text(f'<!DOCTYPE html><html><head><meta charset="utf-8">{_NARROW_SCRIPT}</head><body style="margin:0">'
+    harness.write_text(f'<!DOCTYPE html><html><head><meta charset="utf-8">{_NARROW_SCRIPT}</head>'
+                       '<body style="margin:0">'
                        f'<iframe id="f" style="width:400px;height:1500px;border:0" onload="check()" '
                        f'srcdoc="{html.escape(page, quote=True)}"></iframe></body></html>', encoding="utf-8")
     dom = _run_chromium(exe, tmp_path / "profile", "--window-size=800,1500", "--dump-dom", harness.as_uri())
