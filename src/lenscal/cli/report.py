@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import sys
+import warnings
 
 from ..report import write_report
 
@@ -20,8 +21,10 @@ def _cmd_report(args) -> int:
         truth = as_truth(str(args.truth))
     sources = {"model": args.model, "observations": args.observations, "test": args.test, "truth": args.truth,
                "images": args.images}
-    path = write_report(calib, obs, args.output, test=test, truth=truth, images=args.images, title=args.title,
-                        sources=sources)
+    with warnings.catch_warnings():  # no raw numpy warning reaches the user (as calibrate --output-dir)
+        warnings.simplefilter("ignore", RuntimeWarning)
+        path = write_report(calib, obs, args.output, test=test, truth=truth, images=args.images, title=args.title,
+                            sources=sources)
     print(f"wrote {path} ({path.stat().st_size / 1e6:.2f} MB)", file=sys.stderr)
     return 0
 
@@ -41,4 +44,5 @@ def register_cli(subparsers) -> None:
     p.add_argument("--images", metavar="DIR", help="folder of the calibration images: one or two are shown undistorted")
     p.add_argument("--title", help="page title")
     p.add_argument("--output", required=True, metavar="FILE", help="HTML file to write")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
     p.set_defaults(run=_cmd_report)

@@ -35,10 +35,11 @@ import scipy.linalg
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
+from .._runtime import staged, step
 from ..errors import InputError
 
 __all__ = ["LMResult", "levenberg_marquardt", "batched_levenberg_marquardt", "LOSSES", "robust_loss",
-           "solve_normal", "BlockJacobian", "add_dense_rows"]
+           "solve_normal", "solve_arrow", "BlockJacobian", "add_dense_rows"]
 
 LOSSES = ("linear", "huber", "cauchy")
 
@@ -170,6 +171,38 @@ def solve_normal(A, b):
         return None
 
 
+def solve_arrow(A, b, ng, block, *, min_size=1000):
+    """:func:`solve_normal` for an arrow-shaped ``A``: ``ng`` global unknowns first, then blocks of
+    ``block`` unknowns coupled only to the global ones (a calibration's views). The blocks are
+    eliminated (batched ``block``-square solves) and only the ``ng``-square Schur complement is
+    factored: O(V) work instead of the dense Cholesky's O(V^3) (750 views: 4510 unknowns). Below
+    ``min_size`` unknowns, or when the solution does not satisfy ``A x = b`` (the shape was not an
+    arrow), the dense solve."""
+    N = len(b)
+    V = (N - ng) // block
+    if N < min_size or ng + V * block != N or sp.issparse(A):
+        return solve_normal(A, b)
+    at = ng + block * np.arange(V)[:, None] + np.arange(block)  # (V, block): each block's unknowns
+    D = A[at[:, :, None], at[:, None, :]]  # (V, block, block), gathered without copying A
+    C = A[:ng, ng:].reshape(ng, V, block).transpose(1, 0, 2)    # (V, ng, block)
+    bl = b[ng:].reshape(V, block)
+    try:
+        X = np.linalg.solve(D, np.concatenate([C.transpose(0, 2, 1), bl[:, :, None]], axis=2))
+        S = A[:ng, :ng] - np.einsum("vgk,vkh->gh", C, X[:, :, :ng])
+        rhs = b[:ng] - np.einsum("vgk,vk->g", C, X[:, :, ng])
+        xg = scipy.linalg.cho_solve(scipy.linalg.cho_factor(S, check_finite=False), rhs, check_finite=False)
+    except (np.linalg.LinAlgError, ValueError):
+        return None
+    xl = X[:, :, ng] - np.einsum("vkg,g->vk", X[:, :, :ng], xg)
+    x = np.concatenate([xg, xl.ravel()])
+    if not np.all(np.isfinite(x)):
+        return None
+    scale = np.abs(np.diag(A)).max() * max(np.abs(x).max(), 1e-300) + np.abs(b).max()  # |A_ij| <= max diag
+    if np.abs(A @ x - b).max() > 1e-6 * scale:
+        return solve_normal(A, b)
+    return x
+
+
 def _normal(J, r, w):
     if hasattr(J, "normal"):  # structured Jacobians assemble their own normal equations
         return J.normal(r, w)
@@ -239,6 +272,7 @@ def _dnorm(dx, D):
     return float(np.sqrt(dx @ (D * dx)))
 
 
+@staged("fitting (Levenberg-Marquardt)", unit="it")  # shown (by the CLI) only for a long fit outside any other stage
 def levenberg_marquardt(residual, x0, *, loss="linear", f_scale=1.0, loss_group=1, max_iter=100,
                         ftol=1e-12, xtol=1e-12, gtol=1e-10, atol=0.0, lambda0=1e-4, linear_solver=None,
                         callback=None, trace=None, return_normal=True, secant=False,
@@ -305,6 +339,7 @@ def levenberg_marquardt(residual, x0, *, loss="linear", f_scale=1.0, loss_group=
     status, message = "max_iter", f"stopped after max_iter={max_iter} iterations"
     nit = 0
     for nit in range(1, max_iter + 1):
+        step(f"cost {cost:.6g}")
         if atol > 0 and np.max(np.abs(r), initial=0.0) <= atol:
             status, message, nit = "atol", f"every residual below atol={atol:g}", nit - 1
             break
@@ -357,7 +392,9 @@ def levenberg_marquardt(residual, x0, *, loss="linear", f_scale=1.0, loss_group=
             # MINPACK's test: the actual and the predicted relative decrease both below ftol (a step
             # that gained little while the model promised more is no sign of convergence)
             small_decrease = (cost - cost_new) <= ftol * cost and predicted <= ftol * cost
-            x, J_old, g_old = x_new, J, g
+            x, g_old = x_new, g
+            J_old = J if secant else None
+            J = A = None  # the old Jacobian and normal matrix freed before the new ones are made
             r, J = residual(x, True)
             nfev += 1
             cost, w = _cost_weights(r, loss, f_scale, loss_group)

@@ -8,6 +8,7 @@ from pathlib import Path
 import numpy as np
 
 from .._io import write_atomic
+from .._runtime import stage
 from ..calibration import Calibration
 from ..errors import EstimationError, InputError, LenscalError
 from ..models import OpenCVModel, PolynomialModel
@@ -98,11 +99,16 @@ figure{margin:10px 0 16px}figure img{max-width:100%;height:auto;border:1px solid
 figcaption{font-size:12.5px;color:#444;max-width:1000px}
 .tiles{display:flex;flex-wrap:wrap;gap:10px;margin:10px 0}
 .tile{border:1px solid #d4d7dd;border-radius:6px;padding:6px 12px;min-width:150px;background:#fafbfc}
-.tile .v{font-size:20px;font-weight:600}.tile .k{font-size:12px;color:#555}
+.tile .v{font-size:20px;font-weight:600;overflow-wrap:anywhere}.tile .k{font-size:12px;color:#555}
 .note{color:#444;font-size:13px}.warn{color:#8a4b00;background:#fff4e0;border-left:4px solid #f0a030;padding:4px 10px}
 .meta{color:#555;font-size:13px}.bad{color:#b00000;font-weight:600}
-.scroll{max-height:520px;overflow:auto;display:inline-block;border:1px solid #e2e4e8}
+.scroll{max-height:520px;overflow:auto;width:fit-content;max-width:100%;border:1px solid #e2e4e8}
 .scroll table{margin:0}
+*,*::before,*::after{box-sizing:border-box}
+.tw{max-width:100%;overflow-x:auto;margin:8px 0 12px}.tw table{margin:0}.scroll .tw{overflow:visible;margin:0}
+h1,h2,h3,p,figcaption,nav{overflow-wrap:anywhere}
+@media (max-width:640px){main{padding:10px 10px 40px}h1{font-size:20px}.tile{min-width:0;flex:1 1 120px}
+th,td{padding:3px 5px}}
 """
 
 
@@ -377,9 +383,34 @@ def _section_metrics(c):
     if c.test is None:
         out += _note("No test observations were given: every number here is measured on the data the model was "
                      "fitted to.")
+    out += _held_out_block(c)
     if c.truth is not None:
         out += _truth_block(c)
     return out
+
+
+def _held_out_block(c):
+    """The held-out error the CLI printed (model.json's diagnostics.held_out), or how to get one."""
+    from ..evaluation.crossval import held_out_line
+    h = c.diag.get("held_out")
+    out = "<h3>Held-out error (cross-validation)</h3>"
+    if not isinstance(h, dict) or not _isnum(h.get("mean_error_px")):
+        why = h.get("skipped") if isinstance(h, dict) else None
+        return out + _note((f"No held-out error: {_esc(why)}. " if why else "The model carries no held-out error. ")
+                           + "<code>lenscal calibrate IMAGES --output-dir DIR</code> measures it by 5-fold "
+                           "cross-validation over the views (<code>--kfold K</code>) and stores it in model.json "
+                           "(<code>diagnostics.held_out</code>); <code>lenscal report --test FILE</code> evaluates "
+                           "the model on views of your own that it was not fitted to.")
+    c.facts["held_out"] = h
+    rows = [[str(f.get("fold")), _esc(", ".join(f.get("test_views", [])[:8])
+                                      + (", ..." if len(f.get("test_views", [])) > 8 else "")),
+             _f(f.get("mean_error_px"), ".4f"), _f(f.get("nce"), ".3f"), _f(f.get("train_error_px"), ".4f")]
+            for f in h.get("folds", [])]
+    rows.append(["<b>mean</b>", "", f"<b>{_f(h['mean_error_px'], '.4f')}</b>", _f(h.get("nce"), ".3f"),
+                 _f(h.get("train_error_px"), ".4f")])
+    out += _note("<b>" + _esc(held_out_line(h)) + "</b> (as <code>lenscal calibrate</code> printed it). "
+                 + _esc(h.get("about", "")) + ".")
+    return out + _table(["fold", "held-out views", "held-out error px", "NCE", "training error px"], rows, left=(0, 1))
 
 
 def _truth_block(c):
@@ -492,6 +523,10 @@ def _section_summary(c):
         tiles.append(_tile(_f(_get(m_test, "e_d", "rms_px") or _rms(_stack(c.res_test)[1]), ".3g", "px"),
                            "test reprojection RMS"))
         last = m_test
+    from ..evaluation.crossval import held_out_line
+    h = c.facts.get("held_out")
+    if h:
+        tiles.append(_tile(_f(h["mean_error_px"], ".4f", "px"), f"held-out error ({h.get('kfold', '?')}-fold CV)"))
     label = "test" if c.test is not None else "train"
     tiles.append(_tile(_f(_get(last, "nce", "mean"), ".3g"), f"{label} NCE"))
     tiles.append(_tile(_f(_get(last, "straightness", "rms_px"), ".3g", "px"), f"{label} straightness RMS"))
@@ -514,6 +549,7 @@ def _section_summary(c):
             ["training views", f"{len(c.obs)} ({sum(v.count for v in c.obs.views)} corners)"],
             ["test views", f"{len(c.test)} ({sum(v.count for v in c.test.views)} corners)" if c.test is not None
              else "none"],
+            ["held-out error", _esc(held_out_line(h)) if h else '<a href="#metrics">none in the model</a>'],
             ["truth", "given" if c.truth is not None else "none"],
             ["distortion model", _esc(repr(c.model))]]
     fit = c.diag.get("distortion_fit") if isinstance(c.diag.get("distortion_fit"), dict) else {}
@@ -553,22 +589,43 @@ def make_report(calib: Calibration, obs: Observations, *, test: Observations | N
     obs_all = obs
     if set_aside.any():  # the corners the fit set aside: listed and marked, not in the metrics
         obs = without(obs, set_aside)
-    c = _Ctx(calib, obs, test, t)
-    c.outliers = [(v.name, int(k), v.corners[k]) for v, row in zip(obs_all.views, set_aside) for k in np.flatnonzero(row)]
-    if calib.poses:
-        unknown = [n for n in obs.names if n not in calib.poses]
-        if unknown:
-            c.warnings.append(f"{len(unknown)} of {len(obs)} views of the observations are not among the model's "
-                              f"training views (e.g. {unknown[0]!r}): are these the observations it was "
-                              "calibrated on?")
-    sec = {"coverage": _section_coverage(c), "residuals": _section_residuals(c),
-           "distortion": _section_distortion(c), "uncertainty": _section_uncertainty(c), "views": _section_views(c), "metrics": _section_metrics(c),
-           "parameters": _section_parameters(c), "exports": _section_exports(c, conversions),
-           "model": _section_model(c)}
-    if images is not None:
-        sec["images"] = _images_section(calib, paths, img_notes, (("train", obs), ("test", test)))
-    sec["summary"] = _section_summary(c)  # last: it shows what the others found
+    with stage("report", total=len(SECTIONS) + 1, unit="section") as bar:
+        bar.set_postfix_str("metrics and residuals", refresh=False)
+        c = _Ctx(calib, obs, test, t)
+        c.outliers = [(v.name, int(k), v.corners[k]) for v, row in zip(obs_all.views, set_aside)
+                      for k in np.flatnonzero(row)]
+        if calib.poses:
+            unknown = [n for n in obs.names if n not in calib.poses]
+            if unknown:
+                c.warnings.append(f"{len(unknown)} of {len(obs)} views of the observations are not among the "
+                                  f"model's training views (e.g. {unknown[0]!r}): are these the observations it "
+                                  "was calibrated on?")
+        bar.update(1)
+        sec = _sections(c, bar, conversions, images, paths, img_notes, test)
+    return _page(c, sec, title, sources)
 
+
+def _sections(c, bar, conversions, images, paths, img_notes, test):
+    """The sections' HTML by id, each a step of the ``bar``; the summary last (it shows what the
+    others found)."""
+    calib, obs = c.calib, c.obs
+    builders = {"coverage": _section_coverage, "residuals": _section_residuals, "distortion": _section_distortion,
+                "uncertainty": _section_uncertainty, "views": _section_views, "metrics": _section_metrics, "parameters": _section_parameters,
+                "exports": lambda c: _section_exports(c, conversions), "model": _section_model}
+    if images is not None:
+        builders["images"] = lambda c: _images_section(calib, paths, img_notes, (("train", obs), ("test", test)))
+    builders["summary"] = _section_summary  # last: it shows what the others found
+    bar.total = len(builders) + 1
+    sec = {}
+    for key, build in builders.items():
+        bar.set_postfix_str(key, refresh=False)
+        sec[key] = build(c)
+        bar.update(1)
+    return sec
+
+
+def _page(c, sec, title, sources):
+    """The whole document around the sections."""
     from lenscal import __version__
     title = title or "lenscal calibration report"
     present = [(k, v) for k, v in SECTIONS if k in sec]
