@@ -92,3 +92,12 @@ def test_option_names_as_on_the_command_line(simdir, tmp_path, capsys):
     # given with --set, the option keeps the name it was given by
     assert "`max_iter`" in _err(capsys, base + ["--set", "max_iter=0"])
     assert not (tmp_path / "m.json").exists()
+
+
+def test_warnings_name_command_line_options():
+    from lenscal.cli.common import FIT_FLAGS, cli_option_names
+    w = 'worst: view v1 corner 3, 5.01 px); `outliers="keep"` keeps them'
+    assert cli_option_names(w, FIT_FLAGS).endswith("`--outliers keep` keeps them")
+    assert cli_option_names("option `max_iter` must be a positive integer", FIT_FLAGS) == \
+        "--max-iter must be a positive integer"
+    assert cli_option_names('`centre="x"`', FIT_FLAGS) == '`centre="x"`'  # not an option: unchanged

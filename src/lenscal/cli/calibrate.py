@@ -57,7 +57,7 @@ def _cmd_calibrate(args) -> int:
             for line in selection_lines(calib.diagnostics["model_selection"]):
                 print(line, file=sys.stderr)
         for w in calib.diagnostics.get("warnings", []):
-            print(f"warning: {w}", file=sys.stderr)
+            print(f"warning: {cli_option_names(w, FIT_FLAGS)}", file=sys.stderr)
         return run_output_dir(args, obs, failures, calib)
     save_model(calib, args.output)
     d = calib.distortion
@@ -71,7 +71,7 @@ def _cmd_calibrate(args) -> int:
     print(summary_line(calib.diagnostics.get("field_uncertainty")), file=sys.stderr)
     print(coverage_advice(image_coverage(obs)), file=sys.stderr)
     for w in calib.diagnostics.get("warnings", []):
-        print(f"warning: {w}", file=sys.stderr)
+        print(f"warning: {cli_option_names(w, FIT_FLAGS)}", file=sys.stderr)
     print(f"wrote {args.output}", file=sys.stderr)
     return 0
 

@@ -234,6 +234,11 @@ def cli_option_names(message: str, flags) -> str:
     def sub(m):
         name = m.group(2)
         return f"--{name.replace('_', '-')}" if name in flags else m.group(0)
+
+    def sub_value(m):  # `outliers="keep"` -> `--outliers keep`
+        name, value = m.group(1), m.group(2)
+        return f"`--{name.replace('_', '-')} {value}`" if name in flags else m.group(0)
+    message = re.sub(r'`([a-z_]+)="?([\w.-]+)"?`', sub_value, message)
     return re.sub(r"(model option |option )?`([a-z_]+)`", sub, message)
 
 
