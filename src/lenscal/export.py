@@ -414,8 +414,10 @@ def _preferred(candidates):
     if good:
         fewest = min(c.unsolved for c in good)
         good = [c for c in good if c.unsolved <= fewest + 0.01 * c.pixels]
-        best = min(c.rms_px if np.isfinite(c.rms_px) else np.inf for c in good)
-        return next(c for c in good if c.rms_px <= 1.05 * best)
+        def whole(c):
+            return c.rms_px if np.isfinite(c.rms_px) else np.inf
+        best = min(whole(c) for c in good)
+        return next(c for c in good if whole(c) <= 1.05 * best)
     best = min(inside(c) for c in candidates)
     return next(c for c in candidates if inside(c) <= 1.05 * best)
 
