@@ -48,10 +48,17 @@ RATIONAL_CONFIGS = [dict(num=0, den=1, tangential=False, prism=False), dict(num=
                     dict(num=0, den=3, tangential=False, prism=True), dict(num=2, den=0, tangential=True, prism=False)]
 FISHEYE_CONFIGS = [dict(radial=r, tangential=t) for r, t in ((0, False), (2, False), (3, False), (4, False),
                                                              (2, True), (4, True))]
+# a residual field on the paper's hard lens (polynomial base) and on the wide rational lens
+SPLINE_CONFIGS = [dict(base="polynomial", base_config=dict(radial=2, tangential=True, prism=False),
+                       base_coeffs=[POLY_COEFFS[k] for k in ("k1", "k2", "p1", "p2")], cells=[4, 3],
+                       domain=[0.0, 0.0, 639.0, 479.0], smooth=1.0),
+                  dict(base="rational", base_config=dict(num=1, den=2, tangential=True, prism=False),
+                       base_coeffs=[RATIONAL_COEFFS[k] for k in ("a1", "b1", "b2", "p1", "p2")], cells=[8, 6],
+                       domain=[0.0, 0.0, 639.0, 479.0], smooth=3.0)]
 CONFIGS = {"polynomial": POLY_CONFIGS, "opencv": OPENCV_CONFIGS, "rational": RATIONAL_CONFIGS,
-           "fisheye": FISHEYE_CONFIGS, "kannala_brandt": [{}]}
+           "fisheye": FISHEYE_CONFIGS, "kannala_brandt": [{}], "spline": SPLINE_CONFIGS}
 IMAGE = {"polynomial": (640, 480), "opencv": (640, 480), "rational": (640, 480), "fisheye": (640, 480),
-         "kannala_brandt": (640, 480)}
+         "kannala_brandt": (640, 480), "spline": (640, 480)}
 # cv2.fisheye's model of a ~136 degree (diagonal) fisheye on 640x480
 KB_COEFFS = {"k1": 0.02, "k2": -0.004, "k3": 0.001, "k4": -0.0002}
 REALISTIC = {"polynomial": ((305.0, 257.0), 750.0, POLY_COEFFS), "rational": ((318.5, 241.7), 400.0, RATIONAL_COEFFS),
@@ -67,6 +74,13 @@ def realistic(name, config) -> DistortionModel:
     if name == "opencv":
         return make_model(name, centre=CV_K[:2, 2], scale=(CV_K[0, 0], CV_K[1, 1]),
                           coeffs=CV_DIST[config["n"]], **config)
+    if name == "spline":  # a smooth field of about 1 px on top of its base
+        centre, scale = ((305.0, 257.0), 750.0) if config["base"] == "polynomial" else ((318.5, 241.7), 400.0)
+        probe = make_model(name, centre=centre, scale=scale, **config)
+        nu, nv = probe.shape
+        gu, gv = np.meshgrid(np.linspace(-1, 1, nu), np.linspace(-1, 1, nv))
+        f = np.exp(-2 * ((gu - 0.3) ** 2 + (gv + 0.2) ** 2)) / scale
+        return probe.with_coeffs(np.concatenate([f.ravel(), -0.7 * (gu * gv).ravel() / scale]))
     raise AssertionError(f"no realistic coefficients for model {name!r}: add them to the tests")
 
 
@@ -135,7 +149,7 @@ def test_registry_contents():
 
 def test_make_model_unknown_name_or_option():
     with pytest.raises(InputError, match="unknown distortion model 'brown'; known: polynomial, rational, fisheye, "
-                                         "opencv, kannala_brandt"):
+                                         "opencv, kannala_brandt, spline"):
         make_model("brown", centre=(0, 0), scale=1)
     with pytest.raises(InputError, match="unknown distortion model"):
         make_model(["polynomial"], centre=(0, 0), scale=1)
@@ -178,6 +192,10 @@ def test_zero_coefficients_are_identity(model):
     assert np.all(m0.coeffs == 0) and np.array_equal(m0.centre, model.centre)
     assert m0 == make_model(model.name, centre=model.centre, scale=model.scale, **model.config)
     q = image_grid(IMAGE[model.name], 20.0)
+    if model.name == "spline":  # zero coefficients are the base model
+        np.testing.assert_allclose(m0.undistort(q), m0.base_model.undistort(q), rtol=0, atol=1e-12)
+        assert np.max(np.abs(model.undistort(q) - m0.undistort(q))) > 0.1
+        return
     if not model.zero_is_identity:  # cv2.fisheye's model: zero coefficients are the equidistant lens
         x = (q - m0.centre) / m0.scale
         r = np.hypot(x[:, 0], x[:, 1])

@@ -30,7 +30,7 @@ __all__ = ["hmldc"]
 @method_entry
 def hmldc(obs: Observations, *, model="auto", radial=None, tangential=None, prism=None, num=None, den=None,
           fix_centre=False, centre_sigma="auto", scale="auto", refine="full", loss="linear", f_scale=1.0,
-          max_iter=200, outliers="reject") -> Calibration:
+          max_iter=200, outliers="reject", residual=None, residual_cells=None) -> Calibration:
     """Homography-constrained metric lens-distortion calibration (the default method).
 
     The distortion first, from the board's metric structure: the closed-form start (per-view
@@ -72,9 +72,14 @@ def hmldc(obs: Observations, *, model="auto", radial=None, tangential=None, pris
     t0 = time.perf_counter()
     options = dict(model=model, radial=radial, tangential=tangential, prism=prism, num=num, den=den,
                    fix_centre=fix_centre, centre_sigma=centre_sigma, scale=scale, refine=refine, loss=loss,
-                   f_scale=f_scale, max_iter=max_iter, outliers=outliers)
+                   f_scale=f_scale, max_iter=max_iter, outliers=outliers, residual=residual,
+                   residual_cells=residual_cells)
     if refine not in ("none", "full", None):
         raise InputError(f"option `refine` must be 'none' or 'full', got {refine!r}")
+    if residual not in (None, "spline", "auto"):
+        raise InputError(f"option `residual` must be None, 'spline' or 'auto', got {residual!r}")
+    if residual is not None and refine != "full":
+        raise InputError("option `residual` needs refine='full'")
     if outliers not in ("reject", "keep"):
         raise InputError(f"option `outliers` must be 'reject' or 'keep', got {outliers!r}")
     check_int(max_iter, "option `max_iter`", 1)
@@ -136,6 +141,9 @@ def hmldc(obs: Observations, *, model="auto", radial=None, tangential=None, pris
         support = check_support(obs if mask is None else without(obs, mask), rf, family, config)
         if support:
             warnings.append(support)
+    if residual is not None:
+        rf, one = _residual_field(obs if mask is None or not mask.any() else without(obs, mask), rf, one, diag,
+                                  residual, residual_cells, ro)
     if reject:
         listed = outlier_list(obs, mask, dist)
         diag["outliers"] = listed
@@ -153,6 +161,30 @@ def hmldc(obs: Observations, *, model="auto", radial=None, tangential=None, pris
         diag["warnings"] = warnings
     record_refinement(diag, rf, obs, fix_centre)
     return finish(obs, rf.model, rf.K, rf.rvecs, rf.tvecs, "hmldc", options, diag, t0)
+
+
+def _residual_field(obs, rf, one, diag, residual, cells, ro):
+    """The residual field on top of ``rf`` (:func:`lenscal.methods.residual.try_residual_field`),
+    its row added to the selection table; returns the refinement and its one-to-one check."""
+    from .residual import try_residual_field
+    rf2, row = try_residual_field(obs, rf, cells=cells, force=residual == "spline", **ro)
+    if "model_selection" not in diag:  # a forced model: the table holds it and the field
+        name = describe(rf.model.name, rf.model.config)
+        base = {"model": name, "family": rf.model.name, "config": dict(rf.model.config),
+                "coefficients": len(rf.model.param_names), "heldout_rms_px": row.get("base_heldout_rms_px"),
+                "train_rms_px": float(rf.diagnostics["rms_px"]), "one_to_one": bool(one.ok), "fitted": True,
+                "chosen": True}
+        diag["model_selection"] = {"criterion": "forced model, then the residual field by leave-one-view-out "
+                                                "cross-validation", "chosen": name, "family": rf.model.name,
+                                   "config": dict(rf.model.config), "candidates": [base], "notes": []}
+    sel = diag["model_selection"]
+    for r in sel["candidates"]:
+        r["chosen"] = r["chosen"] and rf2 is rf
+    sel["candidates"].append(row)
+    if rf2 is rf:
+        return rf, one
+    sel.update(chosen=row["model"], family="spline", config=dict(row["config"]))
+    return rf2, check_one_to_one(rf2.model, obs.image_size, observed=obs.corners().reshape(-1, 2))
 
 
 ANCHOR_MEMBER = {"radial": 4, "tangential": True, "prism": False}  # the polynomial start of a forced wide family

@@ -277,14 +277,22 @@ def refine_full(q_views, p_board, model: DistortionModel, K, rvecs, tvecs, *, im
         Kx = np.array([[x[0], 0, x[2]], [0, x[1], x[3]], [0, 0, 1.0]])
         return Kx, to_theta(x[4:4 + nf]), x[4 + nf:].reshape(V, 6)
 
+    penalty = getattr(model, "penalty_rows", None)  # a model's own rows (a spline field's smoothness)
+    n_pen = len(penalty()[0]) if penalty is not None else 0
+
     def extra(theta, x):
         about = x[2:4] if prior_about == "principal_point" else None
         r, E = centre_terms(theta[-2:], image_size if with_barrier else None,
                             (centre_prior[0], cache["w"]) if with_prior else None, about)
+        Tj = theta_jac(x[4:4 + nf])
+        full = np.zeros((len(r) + n_pen, 4 + nf + 6 * V))
+        if n_pen:
+            rp, Ep = model.with_theta(theta).penalty_rows()
+            full[:n_pen, 4:4 + nf] = Ep @ Tj
+            r = np.concatenate([rp, r])
         if not len(r):
             return r, None
-        full = np.zeros((len(r), 4 + nf + 6 * V))
-        full[:, 4:4 + nf] = E @ theta_jac(x[4:4 + nf])[-2:]
+        full[n_pen:, 4:4 + nf] = E @ Tj[-2:]
         if with_prior and prior_about == "principal_point":
             full[-2:, 2:4] = -cache["w"] * np.eye(2)
         return r, full
@@ -295,7 +303,7 @@ def refine_full(q_views, p_board, model: DistortionModel, K, rvecs, tvecs, *, im
         if jac:
             raise EstimationError("the distortion model cannot be evaluated at every corner (a corner beyond the "
                                   "model's field of view, or non-finite parameters)")
-        return np.full(2 * N + 2 * (with_barrier + with_prior), np.inf)
+        return np.full(2 * N + n_pen + 2 * (with_barrier + with_prior), np.inf)
 
     def residual_first_order(x, jac):
         if not np.all(np.isfinite(x)):

@@ -13,6 +13,8 @@ Registered families (:data:`MODELS`):
 - ``fisheye`` (:class:`FisheyeModel`): inverse Kannala-Brandt, ``x/r tan(m theta(r))/m`` with an
   angle polynomial ``theta(r)`` and ``m = S/f``, closed form distorted -> ideal; beyond ~100 degrees.
 - ``kannala_brandt`` (:class:`KannalaBrandtModel`): ``cv2.fisheye``'s model, closed form ideal -> distorted.
+- ``spline`` (:class:`SplineModel`): a fitted undistort-direction model (its coefficients fixed in the
+  configuration) plus a tensor cubic B-spline residual field over the image, closed form distorted -> ideal.
 
 Adding a family (the recipe):
 
@@ -41,12 +43,13 @@ from .kannala_brandt import KannalaBrandtModel
 from .opencv import OpenCVModel
 from .polynomial import PolynomialModel
 from .rational import RationalModel
+from .spline import SplineModel
 
-__all__ = ["DistortionModel", "PolynomialModel", "OpenCVModel", "RationalModel", "FisheyeModel", "KannalaBrandtModel",
+__all__ = ["DistortionModel", "PolynomialModel", "OpenCVModel", "RationalModel", "FisheyeModel", "KannalaBrandtModel", "SplineModel",
            "MODELS", "make_model", "model_from_dict", "invert", "InverseResult"]
 
 MODELS: dict[str, type[DistortionModel]] = {m.name: m for m in (PolynomialModel, RationalModel, FisheyeModel, OpenCVModel,
-                                                                 KannalaBrandtModel)}
+                                                                 KannalaBrandtModel, SplineModel)}
 
 
 def make_model(name: str, *, centre, scale, coeffs=None, **config) -> DistortionModel:

@@ -1,0 +1,178 @@
+"""A smooth residual field on top of the fitted parametric model (``hmldc(residual=...)``).
+
+:func:`fit_residual_field`: the base's fit (model, K, poses) -> a :class:`lenscal.models.SplineModel`
+(the base's coefficients fixed, a tensor cubic B-spline displacement over the image free): its
+closed-form start is the penalised linear least squares of the field on the pairs (observed
+corner, ideal corner ``K pi(R_j p + t_j)`` of the base's fit), then the same ML refinement in the
+distorted image, the field's smoothness and gauge rows added to the residual.
+
+:func:`heldout_field`: the field's leave-one-view-out held-out reprojection energy per view, to
+second order about its fit (as :mod:`lenscal.methods.select` scores the parametric members; the
+field is linear in its coefficients, so the shortcut is nearly exact), for several smoothness
+weights at once. :func:`try_residual_field` keeps the field only when it predicts held-out views
+better than the base by more than one standard error of the per-view differences and is
+one-to-one over the whole image.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from ..errors import EstimationError
+from ..estimation.pinhole import project_views
+from ..models import SplineModel
+from ..models.one_to_one import check_one_to_one
+from .common import refine
+from .fit import fit_closed_form
+from .refine import view_blocks
+from .select import K_SE, MIN_CV_VIEWS, _folds, _prior_terms, _score_family, describe
+
+__all__ = ["default_cells", "fit_residual_field", "heldout_field", "try_residual_field", "SMOOTH_LADDER"]
+
+SMOOTH_LADDER = (0.3, 1.0, 3.0, 10.0)  # smoothness weights scored by cross-validation (per px of S)
+DEFAULT_SMOOTH = 1.0
+
+
+def default_cells(image_size, nx=8) -> tuple[int, int]:
+    """``nx`` cells along u, as many along v as keep them about square (at least 3)."""
+    w, h = image_size
+    return nx, max(3, int(round(nx * h / w)))
+
+
+def _ideal_corners(obs, K, rvecs, tvecs):
+    """Observed corners (N, 2) and their ideal pixels under the fit (K, poses), view by view."""
+    p3 = obs.board.object_points()
+    masks = [np.all(np.isfinite(v.corners), 1) for v in obs.views]
+    q = np.concatenate([v.corners[m] for v, m in zip(obs.views, masks)])
+    p = np.concatenate([p3[m] for m in masks])
+    starts = np.concatenate([[0], np.cumsum([m.sum() for m in masks])])
+    ideal, _, _ = project_views(p, starts, K, rvecs, tvecs, jacobian=False)
+    return q, ideal
+
+
+def fit_residual_field(obs, rf, *, cells=None, smooth=DEFAULT_SMOOTH, **refine_options):
+    """The base fit ``rf`` (FullRefinement of an undistort-direction model) plus a residual field:
+    the closed-form start then the full refinement (see the module docstring). Returns the
+    FullRefinement of the :class:`SplineModel`."""
+    base = rf.model
+    if isinstance(base, SplineModel):
+        base = base.base_model
+    if base.closed_form != "undistort":
+        raise EstimationError(f"a residual field needs an undistort-direction base model, not {base.name}")
+    cells = default_cells(obs.image_size) if cells is None else cells
+    m = SplineModel.on(base, obs.image_size, cells=cells, smooth=smooth)
+    q, ideal = _ideal_corners(obs, rf.K, rf.rvecs, rf.tvecs)
+    m0 = fit_closed_form(q, ideal, m)
+    return refine(obs, m0, rf.K, rf.rvecs, rf.tvecs, **refine_options)
+
+
+def _fold_energies(vb, A_pen, b_pen, fold_of, n_folds):
+    """Each view's held-out energy (V,) px^2 and the training energy px^2 from the view blocks
+    ``vb`` plus the dense normal equations of the penalty (and prior) ``(A_pen, b_pen)``."""
+    S_v, b_v = vb.S, vb.b
+    S_all, b_all = S_v.sum(0) + A_pen, b_v.sum(0) + b_pen
+
+    def solve(S, b):
+        d = np.sqrt(np.maximum(np.diagonal(S, axis1=-2, axis2=-1), 1e-300))
+        A = S / (d[..., :, None] * d[..., None, :])
+        return -np.linalg.solve(A, (b / d)[..., None])[..., 0] / d
+
+    D_all = solve(S_all, b_all)
+    train = float(np.sum(vb.e + 2 * b_v @ D_all + np.einsum("i,vij,j->v", D_all, S_v, D_all)))
+    S_f = np.stack([S_all - S_v[fold_of == k].sum(0) for k in range(n_folds)])
+    b_f = np.stack([b_all - b_v[fold_of == k].sum(0) for k in range(n_folds)])
+    D_k = solve(S_f, b_f)[fold_of]
+    held = vb.e + 2 * np.einsum("vi,vi->v", b_v, D_k) + np.einsum("vi,vij,vj->v", D_k, S_v, D_k)
+    return np.maximum(held, 0.0), max(train, 0.0)
+
+
+def heldout_field(obs, rf, smooths=SMOOTH_LADDER):
+    """Leave-one-view-out held-out energies of the field fitted in ``rf`` (its model a
+    :class:`SplineModel`), second order about that fit, for each smoothness weight in
+    ``smooths``: {smooth: (heldout (V,) px^2, train px^2)}."""
+    m = rf.model
+    vb = view_blocks([v.corners for v in obs.views], obs.board.object_points(), m, rf.K, rf.rvecs, rf.tvecs)
+    names = vb.names
+    K = rf.K
+    x = np.concatenate([[K[0, 0], K[1, 1], K[0, 2], K[1, 2]], m.theta])
+    weight = (rf.diagnostics.get("centre_prior") or {}).get("weight") or 0.0
+    Ap, bp = _prior_terms(names, x, weight)
+    fold_of, n_folds = _folds(len(obs))
+    out = {}
+    for s in smooths:
+        E = SplineModel(m.coeffs, centre=m.centre, scale=m.scale, **dict(m.config, smooth=s)).penalty_matrix()
+        Ef = np.zeros((len(E), len(names)))
+        Ef[:, 4:] = E
+        r = Ef @ x
+        out[s] = _fold_energies(vb, Ap + Ef.T @ Ef, bp + Ef.T @ r, fold_of, n_folds)
+    return out
+
+
+def _base_heldout(obs, rf):
+    """The base model's held-out energies per view, as the selection scores it."""
+    fold_of, n_folds = _folds(len(obs))
+    m = rf.model
+    scores = _score_family(obs, rf, m.name, fold_of, n_folds, True)
+    key = (m.name, tuple(sorted(m.config.items())))
+    return scores[key].heldout_sse
+
+
+def try_residual_field(obs, rf, *, cells=None, force=False, **refine_options):
+    """Fit a residual field on top of the base fit ``rf`` and decide whether to keep it.
+
+    Kept (or always, with ``force``) when its held-out reprojection energy (leave-one-view-out,
+    the best of :data:`SMOOTH_LADDER`, refitted at that weight) is lower than the base's by more
+    than ``K_SE`` standard errors of the per-view differences and it is one-to-one over the image.
+    Returns ``(refinement, row)``: the kept refinement (``rf`` when not kept) and the selection
+    table's row for the field (a dict)."""
+    V = len(obs)
+    n_corners = sum(v.count for v in obs.views)
+    cells = default_cells(obs.image_size) if cells is None else tuple(cells)
+    base = rf.model
+    row = {"model": f"spline {cells[0]}x{cells[1]} on {describe(base.name, base.config)}", "family": "spline",
+           "config": {"cells": list(cells), "base": base.name}, "heldout_rms_px": None, "train_rms_px": None,
+           "coefficients": 2 * (cells[0] + 3) * (cells[1] + 3), "one_to_one": None, "fitted": False, "chosen": False}
+    try:
+        rf_s = fit_residual_field(obs, rf, cells=cells, smooth=DEFAULT_SMOOTH, **refine_options)
+    except (EstimationError, np.linalg.LinAlgError) as e:
+        row["note"] = f"its fit failed: {e}"
+        return rf, row
+    row["coefficients"] = len(rf_s.model.param_names)
+    with_cv = V >= MIN_CV_VIEWS
+    smooth = DEFAULT_SMOOTH
+    held = base_held = None
+    if with_cv:
+        try:
+            scores = heldout_field(obs, rf_s)
+            smooth = min(scores, key=lambda s: scores[s][0].sum())
+            if smooth != DEFAULT_SMOOTH:
+                rf_s = fit_residual_field(obs, rf_s, cells=cells, smooth=smooth, **refine_options)
+                scores = heldout_field(obs, rf_s, (smooth,))
+            held, train = scores[smooth]
+            base_held = _base_heldout(obs, rf)
+            row["base_heldout_rms_px"] = float(np.sqrt(base_held.sum() / n_corners))
+            row["heldout_rms_px"] = float(np.sqrt(held.sum() / n_corners))
+        except (EstimationError, np.linalg.LinAlgError) as e:
+            row["note"] = f"its cross-validation failed: {e}"
+    row["config"]["smooth"] = smooth
+    row["fitted"] = True
+    row["train_rms_px"] = float(rf_s.diagnostics["rms_px"])
+    one = check_one_to_one(rf_s.model, obs.image_size, observed=obs.corners().reshape(-1, 2))
+    row["one_to_one"] = bool(one.ok)
+    if not one.ok:
+        row["rejected"] = one.reason
+    better = False
+    if held is not None and base_held is not None:
+        d = held - base_held
+        se = np.sqrt(len(d)) * np.std(d, ddof=1)
+        better = bool(d.sum() < -K_SE * se)
+        row["heldout_gain_px2"] = float(-d.sum())
+        row["heldout_gain_se_px2"] = float(se)
+    keep = force or (better and one.ok)
+    if not with_cv and not force:
+        row["note"] = f"not tried: {V} views are too few for cross-validation (it needs {MIN_CV_VIEWS})"
+    elif not force and not better and held is not None:
+        row["note"] = "held-out views are not predicted better than by the parametric model by one standard error"
+    if force:
+        row["note"] = "forced (residual=\"spline\")"
+    row["chosen"] = keep
+    return (rf_s if keep else rf), row
