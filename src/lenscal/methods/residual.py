@@ -9,9 +9,10 @@ distorted image, the field's smoothness and gauge rows added to the residual.
 :func:`heldout_field`: the field's leave-one-view-out held-out reprojection energy per view, to
 second order about its fit (as :mod:`lenscal.methods.select` scores the parametric members; the
 field is linear in its coefficients, so the shortcut is nearly exact), for several smoothness
-weights at once. :func:`try_residual_field` keeps the field only when it predicts held-out views
-better than the base by more than one standard error of the per-view differences and is
-one-to-one over the whole image.
+weights at once; the base's coefficients are refitted without each view too (``free_base``), else
+they would leak it. :func:`try_residual_field` keeps the field only when it predicts held-out
+views better than the base by more than one standard error of the per-view differences and by
+2 % of the held-out RMS, and is one-to-one over the whole image.
 """
 from __future__ import annotations
 
@@ -30,6 +31,10 @@ __all__ = ["default_cells", "fit_residual_field", "heldout_field", "try_residual
 
 SMOOTH_LADDER = (0.3, 1.0, 3.0, 10.0)  # smoothness weights scored by cross-validation (per px of S)
 DEFAULT_SMOOTH = 1.0
+# the field must also lower the held-out RMS by this fraction: ~200 coefficients for less is not
+# worth it (on the paper's lens, seeds 0-3 at 0.5 px, the stiffest field scores 0.02 % better
+# than the polynomial, by 1.07 standard errors once in four; real lenses gain 5-10 %)
+MIN_FIELD_GAIN = 0.02
 
 
 def default_cells(image_size, nx=8) -> tuple[int, int]:
@@ -90,6 +95,10 @@ def heldout_field(obs, rf, smooths=SMOOTH_LADDER):
     :class:`SplineModel`), second order about that fit, for each smoothness weight in
     ``smooths``: {smooth: (heldout (V,) px^2, train px^2)}."""
     m = rf.model
+    c = dict(m.config)
+    if not c.get("free_base"):  # the base's coefficients refitted without each view too (else they leak it)
+        c["free_base"] = True
+        m = SplineModel(np.concatenate([c["base_coeffs"], m.coeffs]), centre=m.centre, scale=m.scale, **c)
     vb = view_blocks([v.corners for v in obs.views], obs.board.object_points(), m, rf.K, rf.rvecs, rf.tvecs)
     names = vb.names
     K = rf.K
@@ -121,7 +130,8 @@ def try_residual_field(obs, rf, *, cells=None, force=False, **refine_options):
 
     Kept (or always, with ``force``) when its held-out reprojection energy (leave-one-view-out,
     the best of :data:`SMOOTH_LADDER`, refitted at that weight) is lower than the base's by more
-    than ``K_SE`` standard errors of the per-view differences and it is one-to-one over the image.
+    than ``K_SE`` standard errors of the per-view differences and its held-out RMS by
+    :data:`MIN_FIELD_GAIN`, and it is one-to-one over the image.
     Returns ``(refinement, row)``: the kept refinement (``rf`` when not kept) and the selection
     table's row for the field (a dict)."""
     V = len(obs)
@@ -164,14 +174,16 @@ def try_residual_field(obs, rf, *, cells=None, force=False, **refine_options):
     if held is not None and base_held is not None:
         d = held - base_held
         se = np.sqrt(len(d)) * np.std(d, ddof=1)
-        better = bool(d.sum() < -K_SE * se)
+        gain = 1 - np.sqrt(held.sum() / base_held.sum())
+        better = bool(d.sum() < -K_SE * se and gain >= MIN_FIELD_GAIN)
         row["heldout_gain_px2"] = float(-d.sum())
         row["heldout_gain_se_px2"] = float(se)
     keep = force or (better and one.ok)
     if not with_cv and not force:
         row["note"] = f"not tried: {V} views are too few for cross-validation (it needs {MIN_CV_VIEWS})"
     elif not force and not better and held is not None:
-        row["note"] = "held-out views are not predicted better than by the parametric model by one standard error"
+        row["note"] = (f"held-out views are not predicted better than by the parametric model by {K_SE:g} standard "
+                       f"error and {MIN_FIELD_GAIN:.0%}")
     if force:
         row["note"] = "forced (residual=\"spline\")"
     row["chosen"] = keep

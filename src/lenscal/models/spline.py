@@ -65,7 +65,8 @@ class SplineModel(DistortionModel):
 
     Options: ``base`` (family name), ``base_config`` (its options), ``base_coeffs`` (its fitted
     coefficients, held fixed), ``cells`` (nx, ny), ``domain`` (u_min, v_min, u_max, v_max) px,
-    ``smooth`` (weight of the second-difference penalty, per px of S).
+    ``smooth`` (weight of the second-difference penalty, per px of S), ``free_base`` (the base's
+    coefficients are parameters too, ``base_<name>`` first; what cross-validation refits).
     Parameters: ``du_i_j``, ``dv_i_j`` (field coefficients, i along u, j along v), then the centre.
     """
 
@@ -75,7 +76,7 @@ class SplineModel(DistortionModel):
 
     @classmethod
     def _check_config(cls, base="polynomial", base_config=None, base_coeffs=None, cells=(8, 6), domain=None,
-                      smooth=1.0):
+                      smooth=1.0, free_base=False):
         from . import make_model
         if base not in BASES:
             raise InputError(f"spline model option `base` must be one of {', '.join(BASES)}, got {base!r}")
@@ -101,8 +102,13 @@ class SplineModel(DistortionModel):
             smooth = -1.0
         if not (np.isfinite(smooth) and smooth >= 0):
             raise InputError(f"spline model option `smooth` must be a number >= 0, got {smooth!r}")
-        return {"base": base, "base_config": dict(probe.config), "base_coeffs": [float(v) for v in probe.coeffs],
-                "cells": [nx, ny], "domain": dom, "smooth": smooth}
+        if not isinstance(free_base, bool):
+            raise InputError(f"spline model option `free_base` must be true or false, got {free_base!r}")
+        out = {"base": base, "base_config": dict(probe.config), "base_coeffs": [float(v) for v in probe.coeffs],
+               "cells": [nx, ny], "domain": dom, "smooth": smooth}
+        if free_base:
+            out["free_base"] = True
+        return out
 
     @property
     def shape(self) -> tuple[int, int]:
@@ -111,9 +117,25 @@ class SplineModel(DistortionModel):
         return nx + 3, ny + 3
 
     @property
+    def n_base(self) -> int:
+        """Base coefficients among the parameters (``free_base``: all of them, first; else 0)."""
+        return len(self.config["base_coeffs"]) if self.config.get("free_base") else 0
+
+    @property
     def param_names(self):
         nu, nv = self.shape
-        return tuple(f"{c}_{i}_{j}" for c in ("du", "dv") for j in range(nv) for i in range(nu))
+        head = ()
+        if self.n_base:
+            from . import make_model
+            c = self.config
+            head = tuple("base_" + n for n in make_model(c["base"], centre=(0.0, 0.0), scale=1.0,
+                                                         **c["base_config"]).param_names)
+        return head + tuple(f"{c}_{i}_{j}" for c in ("du", "dv") for j in range(nv) for i in range(nu))
+
+    @property
+    def field_coeffs(self) -> np.ndarray:
+        """The field's coefficients (2, nu nv): du then dv."""
+        return self.coeffs[self.n_base:].reshape(2, -1)
 
     @property
     def base_model(self) -> DistortionModel:
@@ -121,8 +143,8 @@ class SplineModel(DistortionModel):
         if getattr(self, "_base", None) is None:
             from . import make_model
             c = self.config
-            self._base = make_model(c["base"], centre=self.centre, scale=self.scale, coeffs=c["base_coeffs"],
-                                    **c["base_config"])
+            coeffs = self.coeffs[:self.n_base] if self.n_base else c["base_coeffs"]
+            self._base = make_model(c["base"], centre=self.centre, scale=self.scale, coeffs=coeffs, **c["base_config"])
         return self._base
 
     @classmethod
@@ -148,7 +170,7 @@ class SplineModel(DistortionModel):
         idx = (kv[:, None, None] + four[None, :, None]) * nu + (ku[:, None, None] + four[None, None, :])  # (N,4,4)
         W = wv.T[:, :, None] * wu.T[:, None, :]   # (N, 4 v, 4 u)
         S = self.scale
-        C = self.coeffs.reshape(2, nu * nv)
+        C = self.field_coeffs
         F = dF = B = None
         if values or level >= 1:
             Cx, Cy = C[0][idx], C[1][idx]
@@ -180,13 +202,15 @@ class SplineModel(DistortionModel):
         dq = tuple(a + b for a, b in zip(bq, dF))
         if level < 2:
             return out, dq, None
-        m = B.shape[0]
-        P = 2 * m
+        m, nb = B.shape[0], self.n_base
+        P = nb + 2 * m
         dt = np.zeros((2, P + 2) + qx.shape)
         S = self.scale
-        np.multiply(B, S[0], out=dt[0, :m])
-        np.multiply(B, S[1], out=dt[1, m:P])
+        np.multiply(B, S[0], out=dt[0, nb:nb + m])
+        np.multiply(B, S[1], out=dt[1, nb + m:P])
         dt[:, P:] = bt[:, -2:]
+        if nb:
+            dt[:, :nb] = bt[:, :nb]
         return out, dq, dt
 
     def forward(self, q, jacobians=False):
@@ -231,8 +255,8 @@ class SplineModel(DistortionModel):
             blocks = []
             for k in range(2):
                 for M in (D, G):
-                    R = np.zeros((len(M), 2 * m + 2))
-                    R[:, k * m:(k + 1) * m] = M * self.scale[k]
+                    R = np.zeros((len(M), self.n_base + 2 * m + 2))
+                    R[:, self.n_base + k * m:self.n_base + (k + 1) * m] = M * self.scale[k]
                     blocks.append(R)
             self._pen = np.vstack(blocks)
         return self._pen
@@ -245,6 +269,8 @@ class SplineModel(DistortionModel):
         target = c + S * np.asarray(x_out, float)
         ub = self.base_model.forward(q_in)
         _, _, B = self.field_xy(q_in[:, 0], q_in[:, 1], 2, values=False)
+        if self.n_base:
+            raise NotImplementedError("the closed form fits the field on a fixed base (free_base false)")
         m = B.shape[0]
         A = self.penalty_matrix()[:, :2 * m]
         rows = [np.hstack([S[0] * B.T, np.zeros((len(q_in), m))]), np.hstack([np.zeros((len(q_in), m)), S[1] * B.T]), A]
