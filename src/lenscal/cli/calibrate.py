@@ -66,7 +66,8 @@ def _cmd_calibrate(args) -> int:
             print(line, file=sys.stderr)
     print(f"{args.method}: {len(obs)} views, {sum(v.count for v in obs.views)} corners; "
           f"fit rms {fit.get('rms_px', float('nan')):.4f} px; centre ({d.centre[0]:.2f}, {d.centre[1]:.2f}); "
-          + ", ".join(f"{k}={v:.6g}" for k, v in d.params().items()), file=sys.stderr)
+          + (", ".join(f"{k}={v:.6g}" for k, v in d.params().items()) if len(d.param_names) <= 16
+             else f"{d.name} model, {len(d.param_names)} coefficients"), file=sys.stderr)
     print(coverage_advice(image_coverage(obs)), file=sys.stderr)
     for w in calib.diagnostics.get("warnings", []):
         print(f"warning: {w}", file=sys.stderr)

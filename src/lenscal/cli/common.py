@@ -31,7 +31,8 @@ def option_value(text):
         return text
 
 
-FIT_FLAGS = ("model", "radial", "centre_sigma", "scale", "refine", "loss", "f_scale", "max_iter", "outliers")
+FIT_FLAGS = ("model", "radial", "centre_sigma", "scale", "refine", "loss", "f_scale", "max_iter", "outliers",
+             "residual")
 
 
 def fit_options(args) -> dict:
@@ -82,6 +83,10 @@ def add_fit_options(p):
     g.add_argument("--outliers", choices=["reject", "keep"],
                    help="hmldc: 'reject' (default) sets aside corners beyond 4.5 robust standard deviations of "
                         "their view and names them; 'keep' fits every corner")
+    g.add_argument("--residual", choices=["spline", "auto"],
+                   help="hmldc: a smooth residual field (cubic B-spline over the image) on top of the model: 'spline' "
+                        "always, 'auto' when held-out views say it helps (--set residual_cells=[nx,ny], default 8 "
+                        "along u)")
     g.add_argument("--set", action="append", metavar="KEY=VALUE",
                    help="any other method option, e.g. --set variant=rational for fccm (repeatable)")
 

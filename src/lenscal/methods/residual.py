@@ -178,7 +178,8 @@ def try_residual_field(obs, rf, *, cells=None, force=False, **refine_options):
         better = bool(d.sum() < -K_SE * se and gain >= MIN_FIELD_GAIN)
         row["heldout_gain_px2"] = float(-d.sum())
         row["heldout_gain_se_px2"] = float(se)
-    keep = force or (better and one.ok)
+    row["kept_by_auto"] = bool(better and one.ok)  # what residual="auto" decides (also when forced)
+    keep = force or row["kept_by_auto"]
     if not with_cv and not force:
         row["note"] = f"not tried: {V} views are too few for cross-validation (it needs {MIN_CV_VIEWS})"
     elif not force and not better and held is not None:

@@ -1,0 +1,98 @@
+"""The residual field (``hmldc(residual=...)``): does it help where no parametric family fits, and
+never hurt where one does?
+
+Run (from the repo root)::
+
+    PYTHONPATH=src python benchmarks/bench_spline.py sim [--seeds 0 1 2 3 4] [--sigmas 0.1 0.5]
+    PYTHONPATH=src python benchmarks/bench_spline.py real [--only opencsp yakir12 fisheye-stereo-left]
+
+``sim``: the paper's simulation (``simulate(level, sigma, rng=seed)``, 15 training views, the
+paper's board), lenses "hard" and "soft": the default fit and the forced field on top of it
+(``residual="spline"``); whether ``residual="auto"`` keeps it (the table row's ``kept_by_auto``),
+its held-out RMS gain over the parametric model (leave-one-view-out, in standard errors), and the
+whole-image field error (:func:`lenscal.evaluation.field.field_errors`) of both.
+
+``real``: :mod:`bench_heldout_real`'s protocol (4 folds over the views, exact refits, pose of each
+held-out view by PnP + LM in the distorted image) for lenscal's default, the default with the field
+allowed (``residual="auto"``) and the field forced on the chosen model (``residual="spline"``),
+next to OpenCV's four models.
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+import lenscal
+from lenscal.evaluation.field import field_errors
+from lenscal.evaluation.synthetic import simulate
+
+ROOT = Path(__file__).resolve().parent
+
+
+def field_row(calib):
+    return [r for r in calib.diagnostics["model_selection"]["candidates"] if r["family"] == "spline"][0]
+
+
+def run_sim(levels, sigmas, seeds):
+    print("| lens | sigma px | seed | default model | field kept by auto | held-out gain (SE) | "
+          "field err default px | field err forced field px | auto's field err px |")
+    print("|---|---|---|---|---|---|---|---|---|")
+    worse = 0
+    for level in levels:
+        for sigma in sigmas:
+            for seed in seeds:
+                sim = simulate(level, sigma, rng=seed)
+                truth = sim.truth_dict()
+                d = lenscal.calibrate(sim.train)
+                f = lenscal.calibrate(sim.train, residual="spline")
+                row = field_row(f)
+                ed = field_errors(d, truth, train=sim.train)["image"]["rms_px"]
+                ef = field_errors(f, truth, train=sim.train)["image"]["rms_px"]
+                ea = ef if row["kept_by_auto"] else ed
+                worse += ea > ed * 1.001
+                gain = row.get("heldout_gain_px2")
+                se = row.get("heldout_gain_se_px2")
+                g = "-" if gain is None else f"{gain / se:+.2f}" if se else f"{gain:+.3g}"
+                print(f"| {level} | {sigma:g} | {seed} | {d.diagnostics['model_selection']['chosen']} | "
+                      f"{'yes' if row['kept_by_auto'] else 'no'} | {g} | {ed:.4f} | {ef:.4f} | {ea:.4f} |", flush=True)
+    print(f"\nauto worse than the default over the image: {worse} case(s)")
+
+
+def run_real(only, data):
+    sys.path.insert(0, str(ROOT))
+    import bench_heldout_real as bh
+    variants = [("default", {}), ("auto-field", {"residual": "auto"}), ("forced-field", {"residual": "spline"})]
+    results = bh.run(data, variants, only)
+    print("\nHeld-out RMS px (bench_heldout_real's protocol)\n")
+    print(bh.table(results, variants))
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    sub = ap.add_subparsers(dest="what", required=True)
+    s = sub.add_parser("sim")
+    s.add_argument("--levels", nargs="*", default=["hard", "soft"])
+    s.add_argument("--sigmas", nargs="*", type=float, default=[0.1, 0.5])
+    s.add_argument("--seeds", nargs="*", type=int, default=[0, 1, 2, 3, 4])
+    r = sub.add_parser("real")
+    r.add_argument("--only", nargs="*", default=["opencsp", "yakir12", "fisheye-stereo-left"])
+    r.add_argument("--data", type=Path, default=ROOT.parents[0].parent / "shared" / "data")
+    a = ap.parse_args(argv)
+    t0 = time.perf_counter()
+    if a.what == "sim":
+        run_sim(a.levels, a.sigmas, a.seeds)
+    else:
+        if not a.data.is_dir():
+            print(f"no data directory {a.data}; skipped")
+            return 0
+        run_real(a.only, a.data)
+    print(f"\nwall time {time.perf_counter() - t0:.0f} s")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
