@@ -107,3 +107,12 @@ def test_residual_option_is_checked():
         lenscal.calibrate(sim.train, residual="bspline")
     with pytest.raises(InputError, match="option `residual` needs refine='full'"):
         lenscal.calibrate(sim.train, residual="spline", refine="none")
+
+
+def test_field_continues_linearly_beyond_the_image():
+    t = np.array([-3.0, -1.0, 0.0, 6.0, 7.5])
+    k, w, dw = bspline_weights(t, 6)
+    _, w0, dw0 = bspline_weights(np.array([0.0, 6.0]), 6)
+    np.testing.assert_allclose(w[:, 0], w0[:, 0] - 3 * dw0[:, 0], atol=1e-12)
+    np.testing.assert_allclose(w[:, 4], w0[:, 1] + 1.5 * dw0[:, 1], atol=1e-12)
+    np.testing.assert_allclose(dw[:, [0, 1, 2]], np.repeat(dw0[:, :1], 3, axis=1), atol=1e-12)

@@ -6,7 +6,7 @@ best parametric model); its centre is this model's centre (``u0``, ``v0``, free)
 tensor cubic B-spline displacement over the image, two components, on a uniform grid of
 ``cells = (nx, ny)`` cells over ``domain = (u_min, v_min, u_max, v_max)`` px, so
 ``(nx + 3) (ny + 3)`` coefficients per component (dimensionless, in units of the scale ``S``:
-``S F`` is px). Beyond the domain each end cell's cubic piece continues.
+``S F`` is px). Beyond the domain the field continues along its tangent at the border (linear).
 
 :meth:`SplineModel.penalty_rows` are the extra residual rows every fit adds: second differences
 of the coefficients (along u, along v and mixed; weight ``smooth``), so that cells without data
@@ -32,12 +32,17 @@ GAUGE_WEIGHT = 1e3  # per px of S: the affine part of the field is held at zero,
 def bspline_weights(t, n):
     """Uniform cubic B-spline on ``n`` cells, ``t`` (any shape) in cell units (0..n): first basis
     index ``k`` (int, ``t``'s shape), the 4 weights ``w`` and ``dw/dt`` (4,) + shape (basis
-    ``k..k+3``). Basis ``i`` is centred at ``t = i - 1``; outside 0..n the end pieces continue."""
-    k = np.clip(np.floor(np.where(np.isfinite(t), t, 0.0)), 0, n - 1).astype(np.intp)  # NaN stays in s
-    s = t - k
+    ``k..k+3``). Basis ``i`` is centred at ``t = i - 1``. Outside 0..n each basis continues along
+    its tangent at the end (the field linear beyond the image: no fold from a cubic's growth)."""
+    tc = np.clip(t, 0.0, float(n))  # NaN stays NaN
+    k = np.clip(np.floor(np.where(np.isfinite(tc), tc, 0.0)), 0, n - 1).astype(np.intp)
+    s = tc - k
     s2, s3, m = s * s, s * s * s, 1.0 - s
     w = np.stack([m * m * m / 6, (3 * s3 - 6 * s2 + 4) / 6, (-3 * s3 + 3 * s2 + 3 * s + 1) / 6, s3 / 6])
     dw = np.stack([-0.5 * m * m, 1.5 * s2 - 2 * s, -1.5 * s2 + s + 0.5, 0.5 * s2])
+    beyond = t - tc
+    if np.any(beyond != 0):
+        w = w + dw * np.where(np.isfinite(beyond), beyond, 0.0)
     return k, w, dw
 
 
