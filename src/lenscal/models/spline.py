@@ -230,6 +230,16 @@ class SplineModel(DistortionModel):
         (ux, uy), dq, _ = self.forward_xy(q[:, 0], q[:, 1], 1)
         return np.column_stack([ux, uy]), stack2x2(dq)
 
+    def inverse_info(self, target, q0=None, **kw):
+        """The distort direction by Newton (:func:`lenscal.models.base.invert`), started from the
+        base's own inverse (the field is small next to a wide lens's distortion)."""
+        if q0 is None:
+            target = check_points(target, "target")
+            q0 = self.base_model.distort(target)
+            bad = ~np.all(np.isfinite(q0), axis=1)
+            q0[bad] = target[bad]
+        return super().inverse_info(target, q0, **kw)
+
     def _g(self, x, level=2):
         """The contract's normalised form, from :meth:`forward` (``q = c + S x``)."""
         S, c = self.scale, self.centre
