@@ -24,7 +24,7 @@ from ..models import SplineModel
 from ..models.one_to_one import check_one_to_one
 from .common import refine
 from .fit import fit_closed_form
-from .refine import view_blocks
+from .refine import FullRefinement, view_blocks
 from .select import K_SE, MIN_CV_VIEWS, _folds, _prior_terms, _score_family, describe
 
 __all__ = ["default_cells", "fit_residual_field", "heldout_field", "try_residual_field", "SMOOTH_LADDER"]
@@ -54,10 +54,8 @@ def _ideal_corners(obs, K, rvecs, tvecs):
     return q, ideal
 
 
-def fit_residual_field(obs, rf, *, cells=None, smooth=DEFAULT_SMOOTH, **refine_options):
-    """The base fit ``rf`` (FullRefinement of an undistort-direction model) plus a residual field:
-    the closed-form start then the full refinement (see the module docstring). Returns the
-    FullRefinement of the :class:`SplineModel`."""
+def _field_start(obs, rf, cells, smooth):
+    """The field's closed-form start on top of the fit ``rf`` (a :class:`SplineModel`)."""
     base = rf.model
     if isinstance(base, SplineModel):
         base = base.base_model
@@ -66,7 +64,15 @@ def fit_residual_field(obs, rf, *, cells=None, smooth=DEFAULT_SMOOTH, **refine_o
     cells = default_cells(obs.image_size) if cells is None else cells
     m = SplineModel.on(base, obs.image_size, cells=cells, smooth=smooth)
     q, ideal = _ideal_corners(obs, rf.K, rf.rvecs, rf.tvecs)
-    m0 = fit_closed_form(q, ideal, m)
+    return fit_closed_form(q, ideal, m)
+
+
+def fit_residual_field(obs, rf, *, cells=None, smooth=DEFAULT_SMOOTH, **refine_options):
+    """The base fit ``rf`` (FullRefinement of an undistort-direction model) plus a residual field:
+    the closed-form start then the full refinement (see the module docstring). Returns the
+    FullRefinement of the :class:`SplineModel`."""
+    cells = default_cells(obs.image_size) if cells is None else cells
+    m0 = _field_start(obs, rf, cells, smooth)
     return refine(obs, m0, rf.K, rf.rvecs, rf.tvecs, **refine_options)
 
 
@@ -125,67 +131,86 @@ def _base_heldout(obs, rf):
     return scores[key].heldout_sse
 
 
+def _compare(held, base_held, k_se, min_gain):
+    """Is ``held`` (per-view held-out energies) better than ``base_held`` by ``k_se`` standard
+    errors of the per-view differences and ``min_gain`` of the held-out RMS? -> (bool, gain px^2, SE px^2)."""
+    d = held - base_held
+    se = float(np.sqrt(len(d)) * np.std(d, ddof=1))
+    gain = 1 - np.sqrt(held.sum() / base_held.sum())
+    return bool(d.sum() < -k_se * se and gain >= min_gain), float(-d.sum()), se
+
+
 def try_residual_field(obs, rf, *, cells=None, force=False, **refine_options):
     """Fit a residual field on top of the base fit ``rf`` and decide whether to keep it.
 
     Kept (or always, with ``force``) when its held-out reprojection energy (leave-one-view-out,
     the best of :data:`SMOOTH_LADDER`, refitted at that weight) is lower than the base's by more
     than ``K_SE`` standard errors of the per-view differences and its held-out RMS by
-    :data:`MIN_FIELD_GAIN`, and it is one-to-one over the image.
-    Returns ``(refinement, row)``: the kept refinement (``rf`` when not kept) and the selection
-    table's row for the field (a dict)."""
+    :data:`MIN_FIELD_GAIN`, and it is one-to-one over the image. Not forced, the field is first
+    scored at its closed-form start (the same second-order scores: the field is linear in its
+    coefficients) and fitted in full only when that start looks better by half the margin, so a
+    lens the parametric model fits costs one linear solve. Fewer than ``MIN_CV_VIEWS`` views: not
+    tried. Returns ``(refinement, row)``: the kept refinement (``rf`` when not kept) and the
+    selection table's row for the field (a dict)."""
     V = len(obs)
     n_corners = sum(v.count for v in obs.views)
     cells = default_cells(obs.image_size) if cells is None else tuple(cells)
     base = rf.model
     row = {"model": f"spline {cells[0]}x{cells[1]} on {describe(base.name, base.config)}", "family": "spline",
-           "config": {"cells": list(cells), "base": base.name}, "heldout_rms_px": None, "train_rms_px": None,
-           "coefficients": 2 * (cells[0] + 3) * (cells[1] + 3), "one_to_one": None, "fitted": False, "chosen": False}
+           "config": {"cells": list(cells), "base": base.name, "smooth": DEFAULT_SMOOTH}, "heldout_rms_px": None,
+           "train_rms_px": None, "coefficients": 2 * (cells[0] + 3) * (cells[1] + 3), "one_to_one": None,
+           "fitted": False, "chosen": False, "kept_by_auto": False}
+    with_cv = V >= MIN_CV_VIEWS
+    if not with_cv and not force:
+        row["note"] = f"not tried: {V} views are too few for cross-validation (it needs {MIN_CV_VIEWS})"
+        return rf, row
+
+    def rms(e):
+        return float(np.sqrt(e.sum() / n_corners))
+    smooth = DEFAULT_SMOOTH
+    base_held = None
     try:
-        rf_s = fit_residual_field(obs, rf, cells=cells, smooth=DEFAULT_SMOOTH, **refine_options)
+        start = FullRefinement(_field_start(obs, rf, cells, smooth), rf.K, rf.rvecs, rf.tvecs, rf.diagnostics)
+        if with_cv:
+            scores = heldout_field(obs, start)
+            smooth = min(scores, key=lambda s: scores[s][0].sum())
+            base_held = _base_heldout(obs, rf)
+            row["base_heldout_rms_px"] = rms(base_held)
+            ok, gain, se = _compare(scores[smooth][0], base_held, 0.0, MIN_FIELD_GAIN / 2)
+            if not force and not ok:
+                row["config"]["smooth"] = smooth
+                row.update(heldout_rms_px=rms(scores[smooth][0]), train_rms_px=float(np.sqrt(
+                    scores[smooth][1] / n_corners)), heldout_gain_px2=gain, heldout_gain_se_px2=se,
+                    note="scored to second order at its closed-form start: held-out views not predicted better "
+                         "than by the parametric model")
+                return rf, row
+        rf_s = fit_residual_field(obs, rf, cells=cells, smooth=smooth, **refine_options)
     except (EstimationError, np.linalg.LinAlgError) as e:
         row["note"] = f"its fit failed: {e}"
         return rf, row
     row["coefficients"] = len(rf_s.model.param_names)
-    with_cv = V >= MIN_CV_VIEWS
-    smooth = DEFAULT_SMOOTH
-    held = base_held = None
-    if with_cv:
-        try:
-            scores = heldout_field(obs, rf_s)
-            smooth = min(scores, key=lambda s: scores[s][0].sum())
-            if smooth != DEFAULT_SMOOTH:
-                rf_s = fit_residual_field(obs, rf_s, cells=cells, smooth=smooth, **refine_options)
-                scores = heldout_field(obs, rf_s, (smooth,))
-            held, train = scores[smooth]
-            base_held = _base_heldout(obs, rf)
-            row["base_heldout_rms_px"] = float(np.sqrt(base_held.sum() / n_corners))
-            row["heldout_rms_px"] = float(np.sqrt(held.sum() / n_corners))
-        except (EstimationError, np.linalg.LinAlgError) as e:
-            row["note"] = f"its cross-validation failed: {e}"
     row["config"]["smooth"] = smooth
     row["fitted"] = True
     row["train_rms_px"] = float(rf_s.diagnostics["rms_px"])
+    better = False
+    if with_cv:
+        try:
+            held = heldout_field(obs, rf_s, (smooth,))[smooth][0]
+            row["heldout_rms_px"] = rms(held)
+            better, gain, se = _compare(held, base_held, K_SE, MIN_FIELD_GAIN)
+            row.update(heldout_gain_px2=gain, heldout_gain_se_px2=se)
+        except (EstimationError, np.linalg.LinAlgError) as e:
+            row["note"] = f"its cross-validation failed: {e}"
     one = check_one_to_one(rf_s.model, obs.image_size, observed=obs.corners().reshape(-1, 2))
     row["one_to_one"] = bool(one.ok)
     if not one.ok:
         row["rejected"] = one.reason
-    better = False
-    if held is not None and base_held is not None:
-        d = held - base_held
-        se = np.sqrt(len(d)) * np.std(d, ddof=1)
-        gain = 1 - np.sqrt(held.sum() / base_held.sum())
-        better = bool(d.sum() < -K_SE * se and gain >= MIN_FIELD_GAIN)
-        row["heldout_gain_px2"] = float(-d.sum())
-        row["heldout_gain_se_px2"] = float(se)
     row["kept_by_auto"] = bool(better and one.ok)  # what residual="auto" decides (also when forced)
     keep = force or row["kept_by_auto"]
-    if not with_cv and not force:
-        row["note"] = f"not tried: {V} views are too few for cross-validation (it needs {MIN_CV_VIEWS})"
-    elif not force and not better and held is not None:
-        row["note"] = (f"held-out views are not predicted better than by the parametric model by {K_SE:g} standard "
-                       f"error and {MIN_FIELD_GAIN:.0%}")
     if force:
         row["note"] = "forced (residual=\"spline\")"
+    elif not better and row["heldout_rms_px"] is not None:
+        row["note"] = (f"held-out views are not predicted better than by the parametric model by {K_SE:g} standard "
+                       f"error and {MIN_FIELD_GAIN:.0%}")
     row["chosen"] = keep
     return (rf_s if keep else rf), row

@@ -278,7 +278,8 @@ class SplineModel(DistortionModel):
 
     def closed_form_coeffs(self, x_in, x_out):
         """Penalised linear least squares of the field on normalised pairs (the base and centre
-        kept): ``S (x_out - g_base(x_in)) = S F(q_in)`` with :meth:`penalty_rows`."""
+        kept): ``S (x_out - g_base(x_in)) = S F(q_in)`` with :meth:`penalty_rows`, by its normal
+        equations (sparse basis: one (m, m) product)."""
         S, c = self.scale, self.centre
         q_in = c + S * np.asarray(x_in, float)
         target = c + S * np.asarray(x_out, float)
@@ -287,8 +288,13 @@ class SplineModel(DistortionModel):
         if self.n_base:
             raise NotImplementedError("the closed form fits the field on a fixed base (free_base false)")
         m = B.shape[0]
+        Bf = B.reshape(m, -1)
+        BB = Bf @ Bf.T  # the field's basis is shared by both components
         A = self.penalty_matrix()[:, :2 * m]
-        rows = [np.hstack([S[0] * B.T, np.zeros((len(q_in), m))]), np.hstack([np.zeros((len(q_in), m)), S[1] * B.T]), A]
-        rhs = [target[:, 0] - ub[:, 0], target[:, 1] - ub[:, 1], np.zeros(len(A))]
-        M = np.vstack(rows)
-        return np.linalg.lstsq(M, np.concatenate(rhs), rcond=None)[0]
+        N = A.T @ A
+        g = A.T @ np.zeros(len(A))
+        rhs = (target - ub).T  # (2, n) px
+        for k in range(2):
+            N[k * m:(k + 1) * m, k * m:(k + 1) * m] += S[k] ** 2 * BB
+            g[k * m:(k + 1) * m] += S[k] * (Bf @ rhs[k])
+        return np.linalg.solve(N, g)  # the penalty's gauge and smoothness rows make N positive definite
