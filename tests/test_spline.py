@@ -88,7 +88,8 @@ def test_not_chosen_on_the_paper_lens_and_round_trips():
     sel = c.diagnostics["model_selection"]
     assert sel["family"] == "polynomial" and c.distortion.name == "polynomial"
     row = [r for r in sel["candidates"] if r["family"] == "spline"][0]
-    assert row["fitted"] and not row["chosen"] and row["heldout_rms_px"] is not None
+    assert not row["chosen"] and not row["kept_by_auto"] and row["heldout_rms_px"] is not None
+    assert not row["fitted"]  # its closed-form start already scores no better: not fitted in full
     assert sum(r["chosen"] for r in sel["candidates"]) == 1
     # forced: the field is kept whatever the held-out error; the file round trips exactly
     f = lenscal.calibrate(sim.train, residual="spline", residual_cells=(6, 4))
