@@ -104,7 +104,7 @@ def test_not_chosen_on_the_paper_lens_and_round_trips():
 
 def test_residual_option_is_checked():
     sim = simulate("soft", 0.1, rng=0, n_train=3, n_test=0, board=BOARD)
-    with pytest.raises(InputError, match="option `residual` must be None, 'spline' or 'auto'"):
+    with pytest.raises(InputError, match="option `residual` must be None, 'none', 'spline' or 'auto'"):
         lenscal.calibrate(sim.train, residual="bspline")
     with pytest.raises(InputError, match="option `residual` needs refine='full'"):
         lenscal.calibrate(sim.train, residual="spline", refine="none")

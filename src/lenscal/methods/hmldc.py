@@ -68,6 +68,14 @@ def hmldc(obs: Observations, *, model="auto", radial=None, tangential=None, pris
         "reject" (default): corners whose residual exceeds 4.5 robust standard deviations of their
         view are set aside (iteratively, :mod:`lenscal.methods.outliers`) and named in
         ``diagnostics["outliers"]``; "keep": every corner counts.
+    residual : None, "none", "spline" or "auto"
+        A smooth residual field (tensor cubic B-spline over the image, :mod:`lenscal.methods.residual`)
+        on top of the chosen or forced model: "spline" always, "auto" when leave-one-view-out
+        held-out views are predicted better by more than one standard error and 2 % and it is
+        one-to-one (listed in ``diagnostics["model_selection"]``), "none" never; None (default):
+        "auto" when the model is chosen from the data and :data:`FIELD_BY_DEFAULT`, else none.
+    residual_cells : (nx, ny) or None
+        The field's grid (None: 8 cells along u, about square).
     """
     t0 = time.perf_counter()
     options = dict(model=model, radial=radial, tangential=tangential, prism=prism, num=num, den=den,
@@ -76,9 +84,9 @@ def hmldc(obs: Observations, *, model="auto", radial=None, tangential=None, pris
                    residual_cells=residual_cells)
     if refine not in ("none", "full", None):
         raise InputError(f"option `refine` must be 'none' or 'full', got {refine!r}")
-    if residual not in (None, "spline", "auto"):
-        raise InputError(f"option `residual` must be None, 'spline' or 'auto', got {residual!r}")
-    if residual is not None and refine != "full":
+    if residual not in (None, "none", "spline", "auto"):
+        raise InputError(f"option `residual` must be None, 'none', 'spline' or 'auto', got {residual!r}")
+    if residual in ("spline", "auto") and refine != "full":
         raise InputError("option `residual` needs refine='full'")
     if outliers not in ("reject", "keep"):
         raise InputError(f"option `outliers` must be 'reject' or 'keep', got {outliers!r}")
@@ -141,9 +149,11 @@ def hmldc(obs: Observations, *, model="auto", radial=None, tangential=None, pris
         support = check_support(obs if mask is None else without(obs, mask), rf, family, config)
         if support:
             warnings.append(support)
-    if residual is not None:
+    field = residual if residual in ("spline", "auto") else ("auto" if residual is None and auto and FIELD_BY_DEFAULT
+                                                             else None)
+    if field is not None:
         rf, one = _residual_field(obs if mask is None or not mask.any() else without(obs, mask), rf, one, diag,
-                                  residual, residual_cells, ro)
+                                  field, residual_cells, ro)
     if reject:
         listed = outlier_list(obs, mask, dist)
         diag["outliers"] = listed
@@ -187,6 +197,7 @@ def _residual_field(obs, rf, one, diag, residual, cells, ro):
     return rf2, check_one_to_one(rf2.model, obs.image_size, observed=obs.corners().reshape(-1, 2))
 
 
+FIELD_BY_DEFAULT = False  # the automatic choice also tries the residual field (residual=None)
 ANCHOR_MEMBER = {"radial": 4, "tangential": True, "prism": False}  # the polynomial start of a forced wide family
 
 
