@@ -169,6 +169,7 @@ def try_residual_field(obs, rf, *, cells=None, force=False, **refine_options):
         return float(np.sqrt(e.sum() / n_corners))
     smooth = DEFAULT_SMOOTH
     base_held = None
+    pre_ok = False
     try:
         start = FullRefinement(_field_start(obs, rf, cells, smooth), rf.K, rf.rvecs, rf.tvecs, rf.diagnostics)
         if with_cv:
@@ -176,8 +177,8 @@ def try_residual_field(obs, rf, *, cells=None, force=False, **refine_options):
             smooth = min(scores, key=lambda s: scores[s][0].sum())
             base_held = _base_heldout(obs, rf)
             row["base_heldout_rms_px"] = rms(base_held)
-            ok, gain, se = _compare(scores[smooth][0], base_held, 0.0, MIN_FIELD_GAIN / 2)
-            if not force and not ok:
+            pre_ok, gain, se = _compare(scores[smooth][0], base_held, 0.0, MIN_FIELD_GAIN / 2)
+            if not force and not pre_ok:
                 row["config"]["smooth"] = smooth
                 row.update(heldout_rms_px=rms(scores[smooth][0]), train_rms_px=float(np.sqrt(
                     scores[smooth][1] / n_corners)), heldout_gain_px2=gain, heldout_gain_se_px2=se,
@@ -205,7 +206,7 @@ def try_residual_field(obs, rf, *, cells=None, force=False, **refine_options):
     row["one_to_one"] = bool(one.ok)
     if not one.ok:
         row["rejected"] = one.reason
-    row["kept_by_auto"] = bool(better and one.ok)  # what residual="auto" decides (also when forced)
+    row["kept_by_auto"] = bool(pre_ok and better and one.ok)  # what residual="auto" decides (also when forced)
     keep = force or row["kept_by_auto"]
     if force:
         row["note"] = "forced (residual=\"spline\")"
