@@ -71,8 +71,9 @@ def test_bad_options(config, match):
 def test_recovers_a_residual_field_the_polynomial_cannot_fit():
     truth = bumped_lens()
     sim = simulate("hard", 0.1, rng=0, n_train=10, n_test=0, distortion=truth, board=BOARD)
-    poly = lenscal.calibrate(sim.train)
-    spl = lenscal.calibrate(sim.train, residual="auto")
+    poly = lenscal.calibrate(sim.train, residual="none")
+    spl = lenscal.calibrate(sim.train)  # the default tries the field and keeps it
+    assert poly.distortion.name == "polynomial"
     assert spl.distortion.name == "spline" and spl.diagnostics["model_selection"]["family"] == "spline"
     row = [r for r in spl.diagnostics["model_selection"]["candidates"] if r["family"] == "spline"][0]
     assert row["chosen"] and row["one_to_one"] and row["heldout_rms_px"] < row["base_heldout_rms_px"]
@@ -84,7 +85,7 @@ def test_recovers_a_residual_field_the_polynomial_cannot_fit():
 
 def test_not_chosen_on_the_paper_lens_and_round_trips():
     sim = simulate("hard", 0.5, rng=1, n_train=10, n_test=0, board=BOARD)
-    c = lenscal.calibrate(sim.train, residual="auto")
+    c = lenscal.calibrate(sim.train)
     sel = c.diagnostics["model_selection"]
     assert sel["family"] == "polynomial" and c.distortion.name == "polynomial"
     row = [r for r in sel["candidates"] if r["family"] == "spline"][0]
@@ -100,6 +101,12 @@ def test_not_chosen_on_the_paper_lens_and_round_trips():
     np.testing.assert_array_equal(g.undistort(q), f.undistort(q))
     np.testing.assert_allclose(g.distort(g.undistort(q)), q, atol=1e-8)
     assert model_from_dict(f.distortion.to_dict()) == f.distortion
+
+
+def test_noise_free_data_keep_no_field():
+    sim = simulate("hard", 0.0, rng=2, n_train=6, n_test=0, board=BOARD)
+    c = lenscal.calibrate(sim.train)
+    assert c.distortion.name == "polynomial"  # held-out errors are round-off for both
 
 
 def test_residual_option_is_checked():

@@ -197,7 +197,7 @@ def _residual_field(obs, rf, one, diag, residual, cells, ro):
     return rf2, check_one_to_one(rf2.model, obs.image_size, observed=obs.corners().reshape(-1, 2))
 
 
-FIELD_BY_DEFAULT = False  # the automatic choice also tries the residual field (residual=None)
+FIELD_BY_DEFAULT = True  # the automatic choice also tries the residual field (residual=None)
 ANCHOR_MEMBER = {"radial": 4, "tangential": True, "prism": False}  # the polynomial start of a forced wide family
 
 

@@ -35,6 +35,7 @@ DEFAULT_SMOOTH = 1.0
 # worth it (on the paper's lens, seeds 0-3 at 0.5 px, the stiffest field scores 0.02 % better
 # than the polynomial, by 1.07 standard errors once in four; real lenses gain 5-10 %)
 MIN_FIELD_GAIN = 0.02
+MIN_FIELD_GAIN_PX = 1e-3  # and by this much (px): on noise-free data both are round-off
 
 
 def default_cells(image_size, nx=8) -> tuple[int, int]:
@@ -131,13 +132,16 @@ def _base_heldout(obs, rf):
     return scores[key].heldout_sse
 
 
-def _compare(held, base_held, k_se, min_gain):
+def _compare(held, base_held, k_se, min_gain, n_corners):
     """Is ``held`` (per-view held-out energies) better than ``base_held`` by ``k_se`` standard
-    errors of the per-view differences and ``min_gain`` of the held-out RMS? -> (bool, gain px^2, SE px^2)."""
+    errors of the per-view differences, ``min_gain`` of the held-out RMS and ``min_gain /
+    MIN_FIELD_GAIN * MIN_FIELD_GAIN_PX`` px? -> (bool, gain px^2, SE px^2)."""
     d = held - base_held
     se = float(np.sqrt(len(d)) * np.std(d, ddof=1))
-    gain = 1 - np.sqrt(held.sum() / base_held.sum())
-    return bool(d.sum() < -k_se * se and gain >= min_gain), float(-d.sum()), se
+    r_field, r_base = np.sqrt(held.sum() / n_corners), np.sqrt(base_held.sum() / n_corners)
+    ok = (d.sum() < -k_se * se and r_field <= (1 - min_gain) * r_base
+          and r_base - r_field >= min_gain / MIN_FIELD_GAIN * MIN_FIELD_GAIN_PX)
+    return bool(ok), float(-d.sum()), se
 
 
 def try_residual_field(obs, rf, *, cells=None, force=False, **refine_options):
@@ -146,7 +150,7 @@ def try_residual_field(obs, rf, *, cells=None, force=False, **refine_options):
     Kept (or always, with ``force``) when its held-out reprojection energy (leave-one-view-out,
     the best of :data:`SMOOTH_LADDER`, refitted at that weight) is lower than the base's by more
     than ``K_SE`` standard errors of the per-view differences and its held-out RMS by
-    :data:`MIN_FIELD_GAIN`, and it is one-to-one over the image. Not forced, the field is first
+    :data:`MIN_FIELD_GAIN` (and :data:`MIN_FIELD_GAIN_PX`), and it is one-to-one over the image. Not forced, the field is first
     scored at its closed-form start (the same second-order scores: the field is linear in its
     coefficients) and fitted in full only when that start looks better by half the margin, so a
     lens the parametric model fits costs one linear solve. Fewer than ``MIN_CV_VIEWS`` views: not
@@ -177,7 +181,7 @@ def try_residual_field(obs, rf, *, cells=None, force=False, **refine_options):
             smooth = min(scores, key=lambda s: scores[s][0].sum())
             base_held = _base_heldout(obs, rf)
             row["base_heldout_rms_px"] = rms(base_held)
-            pre_ok, gain, se = _compare(scores[smooth][0], base_held, 0.0, MIN_FIELD_GAIN / 2)
+            pre_ok, gain, se = _compare(scores[smooth][0], base_held, 0.0, MIN_FIELD_GAIN / 2, n_corners)
             if not force and not pre_ok:
                 row["config"]["smooth"] = smooth
                 row.update(heldout_rms_px=rms(scores[smooth][0]), train_rms_px=float(np.sqrt(
@@ -198,7 +202,7 @@ def try_residual_field(obs, rf, *, cells=None, force=False, **refine_options):
         try:
             held = heldout_field(obs, rf_s, (smooth,))[smooth][0]
             row["heldout_rms_px"] = rms(held)
-            better, gain, se = _compare(held, base_held, K_SE, MIN_FIELD_GAIN)
+            better, gain, se = _compare(held, base_held, K_SE, MIN_FIELD_GAIN, n_corners)
             row.update(heldout_gain_px2=gain, heldout_gain_se_px2=se)
         except (EstimationError, np.linalg.LinAlgError) as e:
             row["note"] = f"its cross-validation failed: {e}"
