@@ -7,15 +7,16 @@ Run (from the repo root)::
     PYTHONPATH=src python benchmarks/bench_spline.py real [--only opencsp yakir12 fisheye-stereo-left]
 
 ``sim``: the paper's simulation (``simulate(level, sigma, rng=seed)``, 15 training views, the
-paper's board), lenses "hard" and "soft": the default fit and the forced field on top of it
-(``residual="spline"``); whether ``residual="auto"`` keeps it (the table row's ``kept_by_auto``),
-its held-out RMS gain over the parametric model (leave-one-view-out, in standard errors), and the
-whole-image field error (:func:`lenscal.evaluation.field.field_errors`) of both.
+paper's board), lenses "hard" and "soft": the parametric choice alone (``residual="none"``), the
+default (the field tried, kept when held-out views say so) and the field forced on top
+(``residual="spline"``): whether the default keeps it, its held-out gain over the parametric model
+(leave-one-view-out, in standard errors; negative = worse), and the whole-image field error
+(:func:`lenscal.evaluation.field.field_errors`) of each.
 
 ``real``: :mod:`bench_heldout_real`'s protocol (4 folds over the views, exact refits, pose of each
-held-out view by PnP + LM in the distorted image) for lenscal's default, the default with the field
-allowed (``residual="auto"``) and the field forced on the chosen model (``residual="spline"``),
-next to OpenCV's four models.
+held-out view by PnP + LM in the distorted image) for the parametric choice alone
+(``residual="none"``: lenscal's default before the field), the default (field allowed) and the
+field forced on the chosen model (``residual="spline"``), next to OpenCV's four models.
 """
 from __future__ import annotations
 
@@ -38,8 +39,8 @@ def field_row(calib):
 
 
 def run_sim(levels, sigmas, seeds):
-    print("| lens | sigma px | seed | default model | field kept by auto | held-out gain (SE) | "
-          "field err default px | field err forced field px | auto's field err px |")
+    print("| lens | sigma px | seed | parametric choice | field kept by the default | held-out gain (SE) | "
+          "field err parametric px | field err forced field px | field err default px |")
     print("|---|---|---|---|---|---|---|---|---|")
     worse = 0
     for level in levels:
@@ -47,25 +48,27 @@ def run_sim(levels, sigmas, seeds):
             for seed in seeds:
                 sim = simulate(level, sigma, rng=seed)
                 truth = sim.truth_dict()
-                d = lenscal.calibrate(sim.train)
+                d = lenscal.calibrate(sim.train, residual="none")
+                a = lenscal.calibrate(sim.train)
                 f = lenscal.calibrate(sim.train, residual="spline")
                 row = field_row(f)
+                assert (a.distortion.name == "spline") == row["kept_by_auto"]
                 ed = field_errors(d, truth, train=sim.train)["image"]["rms_px"]
                 ef = field_errors(f, truth, train=sim.train)["image"]["rms_px"]
-                ea = ef if row["kept_by_auto"] else ed
+                ea = field_errors(a, truth, train=sim.train)["image"]["rms_px"]
                 worse += ea > ed * 1.001
                 gain = row.get("heldout_gain_px2")
                 se = row.get("heldout_gain_se_px2")
                 g = "-" if gain is None else f"{gain / se:+.2f}" if se else f"{gain:+.3g}"
                 print(f"| {level} | {sigma:g} | {seed} | {d.diagnostics['model_selection']['chosen']} | "
                       f"{'yes' if row['kept_by_auto'] else 'no'} | {g} | {ed:.4f} | {ef:.4f} | {ea:.4f} |", flush=True)
-    print(f"\nauto worse than the default over the image: {worse} case(s)")
+    print(f"\nthe default worse than the parametric choice over the image: {worse} case(s)")
 
 
 def run_real(only, data):
     sys.path.insert(0, str(ROOT))
     import bench_heldout_real as bh
-    variants = [("default", {}), ("auto-field", {"residual": "auto"}), ("forced-field", {"residual": "spline"})]
+    variants = [("parametric", {"residual": "none"}), ("default", {}), ("forced-field", {"residual": "spline"})]
     results = bh.run(data, variants, only)
     print("\nHeld-out RMS px (bench_heldout_real's protocol)\n")
     print(bh.table(results, variants))
