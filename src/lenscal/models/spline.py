@@ -159,6 +159,14 @@ class SplineModel(DistortionModel):
         return cls(coeffs, centre=base.centre, scale=base.scale, base=base.name, base_config=dict(base.config),
                    base_coeffs=list(base.coeffs), cells=cells, domain=(0.0, 0.0, w - 1.0, h - 1.0), smooth=smooth)
 
+    def __repr__(self):
+        b = ", ".join(f"{k}={v:.6g}" for k, v in self.base_model.params().items())
+        nx, ny = self.config["cells"]
+        k0 = self.param_names[0]
+        return (f"SplineModel({self.config['base']} base {b}; field {nx}x{ny} cells, {len(self.param_names)} "
+                f"coefficients ({k0}={self.coeffs[0]:.6g}, ..., max |coeff| {np.max(np.abs(self.coeffs)):.3g}); "
+                f"centre=({self.centre[0]:.3f}, {self.centre[1]:.3f}), scale=({self.scale[0]:g}, {self.scale[1]:g}))")
+
     # -- the field ------------------------------------------------------------------------
     def field_xy(self, qx, qy, level, values=True):
         """``S F`` at pixels ``qx``, ``qy`` (one shape ``s``): ``(Fx, Fy)`` px (None with

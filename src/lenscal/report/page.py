@@ -10,7 +10,7 @@ import numpy as np
 from .._io import write_atomic
 from ..calibration import Calibration
 from ..errors import EstimationError, InputError, LenscalError
-from ..models import OpenCVModel, PolynomialModel
+from ..models import OpenCVModel, PolynomialModel, SplineModel
 from ..evaluation.coverage import MIN_REGION_FILL, REGION_NAMES, coverage_advice, image_coverage
 from ..observations import Observations
 from .analysis import (_cells, _check_inputs, _corner_effects, _exaggeration, _get, _has_K, _image_paths, _meaning,
@@ -373,7 +373,8 @@ def _section_parameters(c):
     m, unc, size = c.model, c.unc, c.size
     eff = _corner_effects(m, size)
     std = unc["std"]
-    total = sum(abs(v) * eff[k] for k, v in m.params().items() if _isnum(eff.get(k)))
+    total = 0.0 if isinstance(m, SplineModel) else sum(abs(v) * eff[k] for k, v in m.params().items()
+                                                       if _isnum(eff.get(k)))
     biggest = c.facts.get("max_distortion")
     if _isnum(biggest) and total > 10 * max(biggest, 1.0):
         c.warnings.append(f"the distortion coefficients largely cancel each other (their separate effects at the "
@@ -381,7 +382,18 @@ def _section_parameters(c):
                           "individually they mean little")
     scale = f"{m.scale[0]:.6g}" + (f" x {m.scale[1]:.6g}" if m.scale[0] != m.scale[1] else "")
     rows = []
-    for name, val in m.params().items():
+    if isinstance(m, SplineModel):  # the base's (fixed) coefficients, then the field in one line
+        rows += [[f"<b>{_esc(k)}</b>", _f(v, ".6g"), "", f"{_esc(m.base_model.name)} base (held fixed)", "", ""]
+                 for k, v in m.base_model.params().items()]
+        w, h = size
+        U, V = np.meshgrid(np.linspace(0, w - 1, 33), np.linspace(0, h - 1, 25))
+        (fx, fy), _, _ = m.field_xy(U.ravel(), V.ravel(), 0)
+        mag = np.hypot(fx, fy)
+        nx, ny = m.config["cells"]
+        rows.append(["<b>field</b>", f"{len(m.param_names)} coefficients", "",
+                     f"cubic B-spline residual field, {nx} x {ny} cells over the image", _f(float(mag.max()), ".3g"),
+                     f"RMS {float(np.sqrt(np.mean(mag ** 2))):.3g}"])
+    for name, val in ([] if isinstance(m, SplineModel) else m.params().items()):
         s, e = std.get(name), eff.get(name)
         rows.append([f"<b>{_esc(name)}</b>", _f(val, ".6g"), _f(s, ".2g"), _meaning(m, name),
                      _f(abs(val) * e if _isnum(e) else None, ".3g"), _f(s * e if _isnum(s) and _isnum(e) else None,
