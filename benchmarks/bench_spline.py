@@ -4,7 +4,8 @@ never hurt where one does?
 Run (from the repo root)::
 
     PYTHONPATH=src python benchmarks/bench_spline.py sim [--seeds 0 1 2 3 4] [--sigmas 0.1 0.5]
-    PYTHONPATH=src python benchmarks/bench_spline.py real [--only opencsp yakir12 fisheye-stereo-left]
+    PYTHONPATH=src python benchmarks/bench_spline.py real [--only opencsp yakir12 fisheye-stereo-left | --all]
+        [--opencv-cache FILE]
 
 ``sim``: the paper's simulation (``simulate(level, sigma, rng=seed)``, 15 training views, the
 paper's board), lenses "hard" and "soft": the parametric choice alone (``residual="none"``), the
@@ -65,11 +66,11 @@ def run_sim(levels, sigmas, seeds):
     print(f"\nthe default worse than the parametric choice over the image: {worse} case(s)")
 
 
-def run_real(only, data):
+def run_real(only, data, opencv_cache=None):
     sys.path.insert(0, str(ROOT))
     import bench_heldout_real as bh
     variants = [("parametric", {"residual": "none"}), ("default", {}), ("forced-field", {"residual": "spline"})]
-    results = bh.run(data, variants, only)
+    results = bh.run(data, variants, only, opencv_cache=opencv_cache)
     print("\nHeld-out RMS px (bench_heldout_real's protocol)\n")
     print(bh.table(results, variants))
 
@@ -84,6 +85,8 @@ def main(argv=None):
     r = sub.add_parser("real")
     r.add_argument("--only", nargs="*", default=["opencsp", "yakir12", "fisheye-stereo-left"])
     r.add_argument("--data", type=Path, default=ROOT.parents[0].parent / "shared" / "data")
+    r.add_argument("--opencv-cache", type=Path, metavar="FILE", help="as bench_heldout_real's")
+    r.add_argument("--all", action="store_true", help="every data set")
     a = ap.parse_args(argv)
     t0 = time.perf_counter()
     if a.what == "sim":
@@ -92,7 +95,7 @@ def main(argv=None):
         if not a.data.is_dir():
             print(f"no data directory {a.data}; skipped")
             return 0
-        run_real(a.only, a.data)
+        run_real(() if a.all else a.only, a.data, a.opencv_cache)
     print(f"\nwall time {time.perf_counter() - t0:.0f} s")
     return 0
 
