@@ -7,6 +7,7 @@ from pathlib import Path
 
 from ..evaluation.coverage import coverage_advice, image_coverage
 from ..errors import InputError
+from ..uncertainty import summary_line
 from .common import (FIT_FLAGS, add_detect_options, add_fit_options, check_alpha, check_output_dir, cli_option_names,
                      detect_from_args, fit_options, selection_lines)
 
@@ -68,6 +69,7 @@ def _cmd_calibrate(args) -> int:
           f"fit rms {fit.get('rms_px', float('nan')):.4f} px; centre ({d.centre[0]:.2f}, {d.centre[1]:.2f}); "
           + (", ".join(f"{k}={v:.6g}" for k, v in d.params().items()) if len(d.param_names) <= 16
              else f"{d.name} model, {len(d.param_names)} coefficients"), file=sys.stderr)
+    print(summary_line(calib.diagnostics.get("field_uncertainty")), file=sys.stderr)
     print(coverage_advice(image_coverage(obs)), file=sys.stderr)
     for w in calib.diagnostics.get("warnings", []):
         print(f"warning: {w}", file=sys.stderr)
