@@ -155,7 +155,7 @@ def field_covariance(model: DistortionModel, cov, q, *, gauge) -> np.ndarray:
     P = Jt.shape[2]
     if cov.shape[-2:] != (P, P) or cov.ndim not in (2, 3):
         raise InputError(f"`cov` must be {P}x{P} (the model's theta) or a stack of them, got {cov.shape}")
-    C = np.einsum("nip,kpq,njq->knij", Jt, cov.reshape(-1, P, P), Jt)
+    C = np.matmul(np.matmul(Jt[None], cov.reshape(-1, 1, P, P)), Jt.transpose(0, 2, 1)[None])  # (K, N, 2, 2), BLAS
     pick = np.argmax(np.nan_to_num(C[:, :, 0, 0] + C[:, :, 1, 1], nan=-1.0), axis=0)
     return C[pick, np.arange(len(Jt))]
 
