@@ -73,6 +73,20 @@ def run_real(only, data, opencv_cache=None):
     results = bh.run(data, variants, only, opencv_cache=opencv_cache)
     print("\nHeld-out RMS px (bench_heldout_real's protocol)\n")
     print(bh.table(results, variants))
+    print("\nPer fold, against the parametric choice: mean difference of the fold RMS px +- its standard error "
+          "(folds better)\n")
+    for name, row in results.items():
+        ms = row["methods"]
+        base = np.array(ms["lenscal parametric"]["fold_rms_px"])
+        cells = []
+        for m in ("lenscal default", "lenscal forced-field"):
+            f = np.array(ms[m]["fold_rms_px"])
+            if len(f) != len(base) or len(f) < 2:
+                cells.append(f"{m}: -")
+                continue
+            d = f - base
+            cells.append(f"{m}: {d.mean():+.4f} +- {d.std(ddof=1) / np.sqrt(len(d)):.4f} ({int((d < 0).sum())}/{len(d)})")
+        print(f"  {name:36s} " + "; ".join(cells))
 
 
 def main(argv=None):
