@@ -124,3 +124,16 @@ def test_field_continues_linearly_beyond_the_image():
     np.testing.assert_allclose(w[:, 0], w0[:, 0] - 3 * dw0[:, 0], atol=1e-12)
     np.testing.assert_allclose(w[:, 4], w0[:, 1] + 1.5 * dw0[:, 1], atol=1e-12)
     np.testing.assert_allclose(dw[:, [0, 1, 2]], np.repeat(dw0[:, :1], 3, axis=1), atol=1e-12)
+
+
+def test_cli_residual_flag(tmp_path, capsys):
+    from lenscal.cli import main
+    sim = simulate("soft", 0.2, rng=4, n_train=6, n_test=0, board=BOARD)
+    lenscal.save_observations(sim.train, tmp_path / "obs.json")
+    out = tmp_path / "model.json"
+    assert main(["calibrate", "--observations", str(tmp_path / "obs.json"), "--output", str(out),
+                 "--residual", "spline", "--set", "residual_cells=[4,3]"]) == 0
+    err = capsys.readouterr().err
+    assert "spline 4x3 on polynomial" in err and "spline model, 84 coefficients" in err
+    c = lenscal.load_model(out)
+    assert c.distortion.name == "spline" and c.options["residual"] == "spline"
