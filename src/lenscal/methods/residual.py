@@ -36,6 +36,10 @@ DEFAULT_SMOOTH = 1.0
 # than the polynomial, by 1.07 standard errors once in four; real lenses gain 5-10 %)
 MIN_FIELD_GAIN = 0.02
 MIN_FIELD_GAIN_PX = 1e-3  # and by this much (px): on noise-free data both are round-off
+# the field is tried only with this many residuals (2 per corner) per coefficient: with fewer its
+# second-order leave-one-out score is optimistic (opencv-stereo-left, our 702 corners, 198
+# coefficients: scored 2.3 % better, the exact 5-fold refits 1.4 % worse)
+MIN_RESIDUALS_PER_COEFF = 10
 
 
 def default_cells(image_size, nx=8) -> tuple[int, int]:
@@ -153,8 +157,8 @@ def try_residual_field(obs, rf, *, cells=None, force=False, **refine_options):
     :data:`MIN_FIELD_GAIN` (and :data:`MIN_FIELD_GAIN_PX`), and it is one-to-one over the image. Not forced, the field is first
     scored at its closed-form start (the same second-order scores: the field is linear in its
     coefficients) and fitted in full only when that start looks better by half the margin, so a
-    lens the parametric model fits costs one linear solve. Fewer than ``MIN_CV_VIEWS`` views: not
-    tried. Returns ``(refinement, row)``: the kept refinement (``rf`` when not kept) and the
+    lens the parametric model fits costs one linear solve. Fewer than ``MIN_CV_VIEWS`` views or
+    fewer than :data:`MIN_RESIDUALS_PER_COEFF` residuals per coefficient: not tried. Returns ``(refinement, row)``: the kept refinement (``rf`` when not kept) and the
     selection table's row for the field (a dict)."""
     V = len(obs)
     n_corners = sum(v.count for v in obs.views)
@@ -167,6 +171,10 @@ def try_residual_field(obs, rf, *, cells=None, force=False, **refine_options):
     with_cv = V >= MIN_CV_VIEWS
     if not with_cv and not force:
         row["note"] = f"not tried: {V} views are too few for cross-validation (it needs {MIN_CV_VIEWS})"
+        return rf, row
+    if 2 * n_corners < MIN_RESIDUALS_PER_COEFF * row["coefficients"] and not force:
+        row["note"] = (f"not tried: {n_corners} corners are too few for its {row['coefficients']} coefficients "
+                       f"(it needs {MIN_RESIDUALS_PER_COEFF} residuals per coefficient)")
         return rf, row
 
     def rms(e):
