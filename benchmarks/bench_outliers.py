@@ -30,13 +30,20 @@ from lenscal.observations import Observations, View, load_observations
 
 def corrupt(obs, fraction, shift, rng):
     """``obs`` with ``fraction`` of its corners moved ``shift`` px in random directions, and the
-    mask (V, N) of the moved corners."""
+    mask (V, N) of the moved corners. A corner the move would take out of the image goes the other
+    way (then, if need be, stops at the border): corners outside the image are refused as bad
+    input, not outliers."""
     c = obs.corners().copy()
     valid = np.flatnonzero(np.isfinite(c[..., 0]).ravel())
     pick = rng.choice(valid, size=max(1, int(round(fraction * valid.size))), replace=False)
     angle = rng.uniform(0, 2 * np.pi, pick.size)
     flat = c.reshape(-1, 2)
-    flat[pick] += shift * np.column_stack([np.cos(angle), np.sin(angle)])
+    step = shift * np.column_stack([np.cos(angle), np.sin(angle)])
+    hi = np.array(obs.image_size, float) - 1.0
+    moved = flat[pick] + step
+    out = np.any((moved < 0) | (moved > hi), axis=1)
+    moved[out] = flat[pick][out] - step[out]
+    flat[pick] = np.clip(moved, 0.0, hi)
     mask = np.zeros(flat.shape[0], bool)
     mask[pick] = True
     views = [View(v.name, c[i]) for i, v in enumerate(obs.views)]
