@@ -62,7 +62,25 @@ def tangential_prism_xy(X, Y, p, s, level):
     return (Tx, Ty), (tuple(J) if level >= 1 else None), (basis if level >= 2 else None)
 
 
-class ComponentMajorModel(DistortionModel):
+class XYAssembledModel(DistortionModel):
+    """A :class:`DistortionModel` whose ``forward`` and ``forward_dq`` are assembled from its
+    component-major :meth:`forward_xy` (value, ``d/dq``, ``d/dtheta``)."""
+
+    def forward(self, q, jacobians=False):
+        """As :meth:`DistortionModel.forward`, assembled from :meth:`forward_xy`."""
+        q = check_points(q)
+        (ux, uy), dq, dt = self.forward_xy(q[:, 0], q[:, 1], 2 if jacobians else 0)
+        out = np.column_stack([ux, uy])
+        if not jacobians:
+            return out
+        return out, stack2x2(dq), dt.transpose(2, 0, 1).copy()
+
+    def forward_dq(self, q):
+        (ux, uy), dq, _ = self.forward_xy(q[:, 0], q[:, 1], 1)
+        return np.column_stack([ux, uy]), stack2x2(dq)
+
+
+class ComponentMajorModel(XYAssembledModel):
     """A :class:`DistortionModel` whose closed form is written once, component-major, in
     :meth:`_parts_xy`; everything else is assembled from it."""
 
@@ -95,18 +113,6 @@ class ComponentMajorModel(DistortionModel):
         dt[0, P], dt[0, P + 1], dt[1, P], dt[1, P + 1] = 1 - dq[0], -dq[1], -dq[2], 1 - dq[3]
         return out, dq, dt
 
-    def forward(self, q, jacobians=False):
-        """As :meth:`DistortionModel.forward`, assembled from :meth:`forward_xy`."""
-        q = check_points(q)
-        (ux, uy), dq, dt = self.forward_xy(q[:, 0], q[:, 1], 2 if jacobians else 0)
-        out = np.column_stack([ux, uy])
-        if not jacobians:
-            return out
-        return out, stack2x2(dq), dt.transpose(2, 0, 1).copy()
-
-    def forward_dq(self, q):
-        (ux, uy), dq, _ = self.forward_xy(q[:, 0], q[:, 1], 1)
-        return np.column_stack([ux, uy]), stack2x2(dq)
 
     def _g(self, x, level=2):
         x = np.asarray(x, dtype=float)

@@ -6,15 +6,15 @@ from __future__ import annotations
 
 import numpy as np
 
-from .._checks import check_flag, check_int, check_points
+from .._checks import check_flag, check_int
 from ..errors import InputError
-from ..estimation.linalg import least_squares, stack2x2
-from .base import DistortionModel
+from ..estimation.linalg import least_squares
+from ._component import XYAssembledModel
 
 __all__ = ["PolynomialModel"]
 
 
-class PolynomialModel(DistortionModel):
+class PolynomialModel(XYAssembledModel):
     """The paper's polynomial model (eq. 2/13), closed form distorted -> undistorted.
 
     Options: ``radial`` 0-6 (k1..k6), ``tangential`` (p1, p2), ``prism`` (s1, s2).
@@ -141,18 +141,6 @@ class PolynomialModel(DistortionModel):
         dt[0, P], dt[0, P + 1], dt[1, P], dt[1, P + 1] = J00, J01 * rho, J10 / rho, J11
         return out, dq, dt
 
-    def forward(self, q, jacobians=False):
-        """As :meth:`DistortionModel.forward`, assembled from :meth:`_forward_xy`."""
-        q = check_points(q)
-        (ux, uy), dq, dt = self.forward_xy(q[:, 0], q[:, 1], 2 if jacobians else 0)
-        out = np.column_stack([ux, uy])
-        if not jacobians:
-            return out
-        return out, stack2x2(dq), dt.transpose(2, 0, 1).copy()
-
-    def forward_dq(self, q):
-        (ux, uy), dq, _ = self.forward_xy(q[:, 0], q[:, 1], 1)
-        return np.column_stack([ux, uy]), stack2x2(dq)
 
     def closed_form_coeffs(self, x_in, x_out):
         """Eq. 15: ``x_out = x_in - B(x_in) k`` is linear in ``k``; the basis component-major."""

@@ -20,7 +20,7 @@ import numpy as np
 
 from .._checks import check_points
 from ..errors import InputError
-from ..estimation.linalg import stack2x2
+from ._component import XYAssembledModel
 from .base import DistortionModel
 
 __all__ = ["SplineModel", "bspline_weights", "BASES"]
@@ -65,7 +65,7 @@ def _difference_rows(nu, nv):
     return np.vstack(rows)
 
 
-class SplineModel(DistortionModel):
+class SplineModel(XYAssembledModel):
     """Parametric base + tensor cubic B-spline residual field, closed form distorted -> ideal.
 
     Options: ``base`` (family name), ``base_config`` (its options), ``base_coeffs`` (its fitted
@@ -226,17 +226,6 @@ class SplineModel(DistortionModel):
             dt[:, :nb] = bt[:, :nb]
         return out, dq, dt
 
-    def forward(self, q, jacobians=False):
-        q = check_points(q)
-        (ux, uy), dq, dt = self.forward_xy(q[:, 0], q[:, 1], 2 if jacobians else 0)
-        out = np.column_stack([ux, uy])
-        if not jacobians:
-            return out
-        return out, stack2x2(dq), dt.transpose(2, 0, 1).copy()
-
-    def forward_dq(self, q):
-        (ux, uy), dq, _ = self.forward_xy(q[:, 0], q[:, 1], 1)
-        return np.column_stack([ux, uy]), stack2x2(dq)
 
     def inverse_info(self, target, q0=None, **kw):
         """The distort direction by Newton (:func:`lenscal.models.base.invert`), started from the
