@@ -126,6 +126,20 @@ def _check_size(image_size):
     return w, h
 
 
+def _check_render_options(image_size, supersample, blur_px, noise_grey):
+    """The image size, supersampling factor and image degradations of a render, checked:
+    returns ``(w, h, supersample)``."""
+    w, h = _check_size(image_size)
+    s = int(supersample)
+    if s < 1:
+        raise InputError(f"`supersample` must be >= 1, got {supersample!r}")
+    if not (np.isfinite(blur_px) and blur_px >= 0):
+        raise InputError(f"`blur_px` must be >= 0, got {blur_px!r}")
+    if not (np.isfinite(noise_grey) and noise_grey >= 0):
+        raise InputError(f"`noise_grey` must be >= 0, got {noise_grey!r}")
+    return w, h, s
+
+
 def render_view(board: Board, K, distortion, rvec, tvec, image_size, *, supersample: int = 4,
                 blur_px: float = 0.0, noise_grey: float = 0.0, lighting: float | None = None,
                 rng=None, margin_squares: int = 1, black: float = 0.08, white: float = 0.92,
@@ -151,16 +165,9 @@ def render_view(board: Board, K, distortion, rvec, tvec, image_size, *, supersam
     """
     import cv2
 
-    w, h = _check_size(image_size)
     if not isinstance(board, Board):
         raise InputError("`board` must be a lenscal.Board")
-    s = int(supersample)
-    if s < 1:
-        raise InputError(f"`supersample` must be >= 1, got {supersample!r}")
-    if not (np.isfinite(blur_px) and blur_px >= 0):
-        raise InputError(f"`blur_px` must be >= 0, got {blur_px!r}")
-    if not (np.isfinite(noise_grey) and noise_grey >= 0):
-        raise InputError(f"`noise_grey` must be >= 0, got {noise_grey!r}")
+    w, h, s = _check_render_options(image_size, supersample, blur_px, noise_grey)
     if lighting is not None and not (0 <= lighting < 1):
         raise InputError(f"`lighting` must be None or a strength in [0, 1), got {lighting!r}")
     dtype = np.dtype(dtype)

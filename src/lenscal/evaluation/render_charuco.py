@@ -21,7 +21,7 @@ import numpy as np
 from ..board import CharucoBoard
 from ..errors import InputError
 from ..estimation.pinhole import project
-from .render import _board_uv, _check_size
+from .render import _board_uv, _check_render_options
 from .synthetic import _random_pose
 
 __all__ = ["render_charuco_view", "charuco_poses", "render_charuco_views", "visible_corners"]
@@ -55,14 +55,9 @@ def render_charuco_view(cboard: CharucoBoard, K, distortion, rvec, tvec, image_s
     white border around the squares; beyond it ``background``. Blur (sigma, px) and Gaussian noise
     (grey levels of 255) as in :func:`lenscal.evaluation.render.render_view`.
     """
-    w, h = _check_size(image_size)
     if not isinstance(cboard, CharucoBoard):
         raise InputError("`cboard` must be a lenscal.board.CharucoBoard")
-    s = int(supersample)
-    if s < 1:
-        raise InputError(f"`supersample` must be >= 1, got {supersample!r}")
-    if not (np.isfinite(blur_px) and blur_px >= 0) or not (np.isfinite(noise_grey) and noise_grey >= 0):
-        raise InputError("`blur_px` and `noise_grey` must be >= 0")
+    w, h, s = _check_render_options(image_size, supersample, blur_px, noise_grey)
     P = int(px_per_square)
     tex = cboard.texture(P, margin_squares).astype(np.float32) * np.float32((white - black) / 255.0) + np.float32(black)
     m = int(round(margin_squares * P))
