@@ -126,6 +126,19 @@ def _check_size(image_size):
     return w, h
 
 
+def _blur_and_noise(img, blur_px, noise_grey, rng):
+    """A rendered image (grey in [0, 1]) blurred (Gaussian, sigma ``blur_px`` px), in grey levels of
+    255, with Gaussian noise (sigma ``noise_grey`` levels) added; not yet rounded or clipped."""
+    import cv2
+    if blur_px > 0:
+        k = 2 * int(np.ceil(4 * blur_px)) + 1
+        img = cv2.GaussianBlur(img, (k, k), blur_px, borderType=cv2.BORDER_REFLECT)
+    img = img * 255.0
+    if noise_grey > 0:
+        img = img + rng.normal(0.0, noise_grey, img.shape)
+    return img
+
+
 def _check_render_options(image_size, supersample, blur_px, noise_grey):
     """The image size, supersampling factor and image degradations of a render, checked:
     returns ``(w, h, supersample)``."""
@@ -163,8 +176,6 @@ def render_view(board: Board, K, distortion, rvec, tvec, image_size, *, supersam
 
     ``corners_truth`` are the exact distorted images of the board points (row-major).
     """
-    import cv2
-
     if not isinstance(board, Board):
         raise InputError("`board` must be a lenscal.Board")
     w, h, s = _check_render_options(image_size, supersample, blur_px, noise_grey)
@@ -207,12 +218,7 @@ def render_view(board: Board, K, distortion, rvec, tvec, image_size, *, supersam
         ramp = (xx - (w - 1) / 2) * np.cos(phi) + (yy - (h - 1) / 2) * np.sin(phi)
         ramp = (ramp - ramp.min()) / max(np.ptp(ramp), 1e-12)
         img *= 1.0 - lighting * ramp
-    if blur_px > 0:
-        k = 2 * int(np.ceil(4 * blur_px)) + 1
-        img = cv2.GaussianBlur(img, (k, k), blur_px, borderType=cv2.BORDER_REFLECT)
-    img = img * 255.0
-    if noise_grey > 0:
-        img = img + rng.normal(0.0, noise_grey, img.shape)
+    img = _blur_and_noise(img, blur_px, noise_grey, rng)
     if dtype == np.uint8:
         out = np.clip(np.rint(img), 0, 255).astype(np.uint8)
     elif dtype == np.uint16:

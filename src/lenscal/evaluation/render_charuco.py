@@ -21,7 +21,7 @@ import numpy as np
 from ..board import CharucoBoard
 from ..errors import InputError
 from ..estimation.pinhole import project
-from .render import _board_uv, _check_render_options
+from .render import _blur_and_noise, _board_uv, _check_render_options
 from .synthetic import _random_pose
 
 __all__ = ["render_charuco_view", "charuco_poses", "render_charuco_views", "visible_corners"]
@@ -94,12 +94,7 @@ def render_charuco_view(cboard: CharucoBoard, K, distortion, rvec, tvec, image_s
             bot = flat[i00 + tw] * (1 - ax) + flat[i00 + tw + 1] * ax
             img += np.where(inside, top * (1 - ay) + bot * ay, background)
     img /= s * s
-    if blur_px > 0:
-        k = 2 * int(np.ceil(4 * blur_px)) + 1
-        img = cv2.GaussianBlur(img, (k, k), blur_px, borderType=cv2.BORDER_REFLECT)
-    img = img * 255.0
-    if noise_grey > 0:
-        img = img + rng.normal(0.0, noise_grey, img.shape)
+    img = _blur_and_noise(img, blur_px, noise_grey, rng)
     out = np.clip(np.rint(img), 0, 255).astype(np.uint8)
     qi = project(board.object_points(), K, rvec, tvec)
     truth = qi if distortion is None else distortion.distort(qi)
