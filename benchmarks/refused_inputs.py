@@ -15,7 +15,6 @@ import json
 import tempfile
 from pathlib import Path
 
-import numpy as np
 
 from lenscal.cli import main
 from lenscal.evaluation.synthetic import simulate

@@ -10,7 +10,7 @@ from lenscal.evaluation import field_error
 from lenscal.evaluation.synthetic import simulate
 from lenscal.methods import calibrate
 from lenscal.models import PolynomialModel
-from lenscal.uncertainty import (GRID, field_std, field_uncertainty, gauge_free_jacobian, homography_tangent,
+from lenscal.uncertainty import (GRID, field_std, gauge_free_jacobian, homography_tangent,
                                  image_grid, theta_covariance)
 
 SIZE = (640, 480)

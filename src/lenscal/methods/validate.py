@@ -57,6 +57,12 @@ def screen_views(obs) -> tuple[Observations, dict]:
     (nearly) coincident or collinear (rms spread across their line below ``SPREAD_TOLERANCE`` of
     the image diagonal: no homography), or a duplicate of an earlier view (the same corners
     detected, within ``DUPLICATE_TOLERANCE`` of the diagonal). ``obs`` itself when none is."""
+    kept, dropped, _ = _screen(obs)
+    return kept, dropped
+
+
+def _screen(obs):
+    """:func:`screen_views`, and ``{twin name: [names of its duplicates]}``."""
     diag = float(np.hypot(*obs.image_size))
     spread = _spread(obs)
     C = obs.corners()
@@ -65,7 +71,7 @@ def screen_views(obs) -> tuple[Observations, dict]:
     # with as many corners and means that close are compared corner by corner (750 views: 0.1 s, not 8)
     count = ok.sum(1)
     mean = np.where(ok[..., None], C, 0.0).sum(1) / np.maximum(count, 1)[:, None]
-    dropped, kept = {}, []
+    dropped, kept, twins = {}, [], {}
     for j, v in enumerate(obs.views):
         s_along, s_across = spread[j]
         if s_along < SPREAD_TOLERANCE * diag:
@@ -83,24 +89,21 @@ def screen_views(obs) -> tuple[Observations, dict]:
             d = np.where(ok[j][None, :, None], np.abs(C[k] - C[j]), 0.0).max(axis=(1, 2))
             twin = np.flatnonzero(same & (d <= DUPLICATE_TOLERANCE * diag))
             if twin.size:
-                dropped[v.name] = f"a duplicate of view {obs.views[k[twin[0]]].name} (the same corners)"
+                first = obs.views[k[twin[0]]].name
+                dropped[v.name] = f"a duplicate of view {first} (the same corners)"
+                twins.setdefault(first, []).append(v.name)
                 continue
         kept.append(j)
     if not dropped:
-        return obs, {}
-    return obs.subset(kept), dropped
+        return obs, {}, {}
+    return obs.subset(kept), dropped, twins
 
 
-def _why_too_few(obs, dropped) -> str:
-    """'12 duplicates of view a, 1 collinear (b)' for the refusal message."""
-    twins, other = {}, []
-    for name, why in dropped.items():
-        if why.startswith("a duplicate of view "):
-            twin = why[len("a duplicate of view "):].split(" (the same")[0]
-            twins.setdefault(twin, []).append(name)
-        else:
-            other.append(name)
+def _why_too_few(dropped, twins) -> str:
+    """'12 duplicates of view a; 1 with coincident or collinear corners (b)' for the refusal."""
     parts = [f"{len(n)} duplicate{'s' if len(n) > 1 else ''} of view {t}" for t, n in twins.items()]
+    duplicates = {n for names in twins.values() for n in names}
+    other = [name for name in dropped if name not in duplicates]
     if other:
         parts.append(f"{len(other)} with coincident or collinear corners ({', '.join(other)})")
     return "; ".join(parts)
@@ -120,11 +123,11 @@ def check_views(obs, need_views: int = MIN_VIEWS, need_points: int = MIN_CORNERS
     if len(usable) < len(obs.views):
         bad = [v.name for v in obs.views if v.count < need_points]
         raise InsufficientDataError(f"view(s) {', '.join(bad)} have fewer than {need_points} corners; drop them")
-    kept, dropped = screen_views(obs)
+    kept, dropped, twins = _screen(obs)
     if len(kept) < need_views:
         raise InsufficientDataError(f"need at least {need_views} distinct views with {need_points}+ corners "
                                     f"each, not on one line; {len(obs)} given, {len(kept)} distinct: "
-                                    f"{_why_too_few(obs, dropped)}")
+                                    f"{_why_too_few(dropped, twins)}")
     return kept, dropped
 
 
