@@ -10,7 +10,7 @@ from ..errors import InputError
 from ..estimation.pinhole import apply_homography, project
 from ..models import DistortionModel
 from ..observations import Observations
-from ..uncertainty import image_grid, inside_polygon
+from ..uncertainty import convex_hull, image_grid, inside_polygon
 from .truth import as_truth, check_calibration, check_compatible, size_label
 
 __all__ = ["image_grid", "field_error", "field_errors", "training_region", "inside_polygon", "best_homography",
@@ -49,17 +49,15 @@ def field_error(estimated: DistortionModel, truth: DistortionModel, image_size, 
 def training_region(train) -> np.ndarray:
     """Convex hull (M, 2) of every detected corner of the training observations ``train``
     (distorted pixels), counter-clockwise. ``train`` is an :class:`Observations` or an (N, 2) array."""
-    from scipy.spatial import ConvexHull
     pts = np.concatenate([v.corners for v in train.views]) if isinstance(train, Observations) \
         else np.asarray(train, float).reshape(-1, 2)
-    pts = pts[np.all(np.isfinite(pts), 1)]
-    if len(pts) < 3:
-        raise InputError(f"the training region needs at least 3 corners, got {len(pts)}")
-    try:
-        hull = ConvexHull(pts)
-    except Exception:  # qhull: all points collinear
-        raise InputError("the training corners are collinear; they cover no region") from None
-    return pts[hull.vertices]
+    n = int(np.all(np.isfinite(pts), 1).sum())
+    if n < 3:
+        raise InputError(f"the training region needs at least 3 corners, got {n}")
+    hull = convex_hull(pts)
+    if hull is None:
+        raise InputError("the training corners are collinear; they cover no region")
+    return hull
 
 
 def training_corners_from_poses(calib):
