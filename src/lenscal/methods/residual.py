@@ -24,8 +24,8 @@ from ..models import SplineModel
 from ..models.one_to_one import check_one_to_one
 from .common import refine
 from .fit import fit_closed_form
-from .refine import FullRefinement, view_blocks
-from .select import K_SE, MIN_CV_VIEWS, _folds, _prior_terms, _score_family, describe
+from .refine import FullRefinement
+from .select import K_SE, MIN_CV_VIEWS, _folds, _prior_terms, _score_family, _view_blocks, describe
 
 __all__ = ["default_cells", "fit_residual_field", "heldout_field", "try_residual_field", "SMOOTH_LADDER"]
 
@@ -110,7 +110,7 @@ def heldout_field(obs, rf, smooths=SMOOTH_LADDER):
     if not c.get("free_base"):  # the base's coefficients refitted without each view too (else they leak it)
         c["free_base"] = True
         m = SplineModel(np.concatenate([c["base_coeffs"], m.coeffs]), centre=m.centre, scale=m.scale, **c)
-    vb = view_blocks([v.corners for v in obs.views], obs.board.object_points(), m, rf.K, rf.rvecs, rf.tvecs)
+    vb = _view_blocks(obs, m, rf)  # chunked over the views, as the selection's
     names = vb.names
     K = rf.K
     x = np.concatenate([[K[0, 0], K[1, 1], K[0, 2], K[1, 2]], m.theta])
