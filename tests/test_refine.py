@@ -133,3 +133,31 @@ def test_first_order_and_exact_refinements_agree():
     assert field_error(first.model, exact.model, SIZE)["rms"] < 1e-3
     np.testing.assert_allclose(first.K, exact.K, atol=0.02)
     np.testing.assert_allclose(first.model.centre, exact.model.centre, atol=0.1)
+
+
+@pytest.mark.parametrize("missing", [False, True])
+def test_block_gradients_are_each_views_score(missing):
+    """Row j of ``block_gradients`` is J^T W r over view j's residuals alone (the clustered
+    covariance's scores), for the padded Jacobian and the exact path's BlockJacobian."""
+    from lenscal.estimation.lm import BlockJacobian
+    q_views, p3, m, K, rv, tv = _problem(missing)
+    masks = [np.all(np.isfinite(q), 1) for q in q_views]
+    prob = _PaddedProblem(q_views, p3, masks, m.centre)
+    P = len(m.theta)
+    tr, st, r = _residual(prob, K, m, rv, tv)
+    rng = np.random.default_rng(2)
+    extra = rng.normal(size=(2, 4 + P + 18))
+    Jp = prob.jacobian(K, rv, m, np.eye(P), tr, st, extra)
+    Jd = Jp.toarray()
+    rr = np.concatenate([r, rng.normal(size=2)])
+    counts = [int(ok.sum()) for ok in masks]
+    starts = 2 * np.concatenate([[0], np.cumsum(counts)])
+    ng = 4 + P
+    Jb = BlockJacobian(Jd[:starts[-1], :ng], np.concatenate(
+        [Jd[starts[j]:starts[j + 1], ng + 6 * j: ng + 6 * j + 6] for j in range(3)]), starts, extra)
+    for w in (None, rng.uniform(0.1, 1.0, len(rr))):
+        ww = np.ones(len(rr)) if w is None else w
+        ref = np.stack([(Jd[starts[j]:starts[j + 1]].T * ww[starts[j]:starts[j + 1]]) @ rr[starts[j]:starts[j + 1]]
+                        for j in range(3)])
+        for jac in (Jp, Jb):
+            np.testing.assert_allclose(jac.block_gradients(rr, w), ref, rtol=1e-10, atol=1e-9 * np.abs(ref).max())

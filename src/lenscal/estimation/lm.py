@@ -120,6 +120,22 @@ class BlockJacobian:
         add_dense_rows(A, g, self.extra, r[M:], None if w is None else w[M:])
         return A, g
 
+    def block_gradients(self, r, w=None) -> np.ndarray:
+        """(V, ng + nb V): row j is ``J^T W_j r`` over block j's residuals only (the dense rows
+        excluded), ``w`` per-residual weights or None: each block's score, for a clustered
+        covariance."""
+        M = self.G.shape[0]
+        ng, nb, V = self.G.shape[1], self.L.shape[1], len(self.starts) - 1
+        rw = r[:M] if w is None else r[:M] * w[:M]
+        starts = np.asarray(self.starts)
+        nonempty = starts[1:] > starts[:-1]  # (reduceat would give an empty block its next row)
+        at = starts[:-1][nonempty]
+        out = np.zeros((V, ng + nb * V))
+        out[nonempty, :ng] = np.add.reduceat(self.G * rw[:, None], at, axis=0)
+        views = np.flatnonzero(nonempty)[:, None]
+        out[views, ng + nb * views + np.arange(nb)] = np.add.reduceat(self.L * rw[:, None], at, axis=0)
+        return out
+
     def toarray(self) -> np.ndarray:
         """The dense Jacobian (for tests and small problems)."""
         ng, nb, V = self.G.shape[1], self.L.shape[1], len(self.starts) - 1

@@ -210,6 +210,28 @@ class _PaddedJacobian:
         add_dense_rows(A, g, self.extra, r[M:], None if w is None else w[M:])
         return A, g
 
+    def block_gradients(self, r, w=None) -> np.ndarray:
+        """(V, ng + 6 V): row j is ``J^T W_j r`` over view j's residuals only (the dense rows
+        excluded), as :meth:`lenscal.estimation.lm.BlockJacobian.block_gradients`."""
+        V, ng, n = self.problem.V, self.ng, self.problem.n
+        H = self.H.reshape(V, ng + 6, 2 * n)
+        rp = self.r_pad.reshape(V, 2 * n)
+        if w is not None:
+            M = self.problem.n_res
+            if self.problem.full:
+                wp = w[:M].reshape(V, n, 2).transpose(0, 2, 1).reshape(V, 2 * n)
+            else:
+                wp = np.zeros(V * 2 * n)
+                wp[self.problem.gather] = w[:M]
+                wp = wp.reshape(V, 2 * n)
+            rp = rp * wp
+        b = (H @ rp[:, :, None])[..., 0]  # (V, ng + 6)
+        out = np.zeros((V, ng + 6 * V))
+        out[:, :ng] = b[:, :ng]
+        views = np.arange(V)[:, None]
+        out[views, ng + 6 * views + np.arange(6)] = b[:, ng:]
+        return out
+
     def toarray(self) -> np.ndarray:
         """The dense Jacobian in the LM's (compact) residual order."""
         V, ng, n = self.problem.V, self.ng, self.problem.n
@@ -425,11 +447,8 @@ def _view_noise_uncertainty(residual, res, T, names, starts, counts, dof, loss="
     # views as clusters: the score of each view's residuals summed before squaring, so that any
     # correlation of a view's corner errors (real data: 0.1-0.8 between neighbours) counts
     meat_c = jac.normal(r, np.concatenate([np.zeros(M), np.full(len(r) - M, sigma2) * w[M:] ** 2]))[0]
-    for j in range(len(counts)):
-        wj = np.zeros(len(r))
-        wj[starts[j]:starts[j + 1]] = w[starts[j]:starts[j + 1]]
-        g = jac.normal(r, wj)[1]
-        meat_c += np.outer(g, g)
+    scores = jac.block_gradients(r, w)  # (V, n): each view's score
+    meat_c += scores.T @ scores
     meat_c *= len(counts) / max(len(counts) - 1, 1)
     Cc = T @ (X.T @ meat_c @ X) @ T.T
     sc = np.sqrt(np.clip(np.diag(Cc), 0, None))
