@@ -161,3 +161,39 @@ def test_block_gradients_are_each_views_score(missing):
                         for j in range(3)])
         for jac in (Jp, Jb):
             np.testing.assert_allclose(jac.block_gradients(rr, w), ref, rtol=1e-10, atol=1e-9 * np.abs(ref).max())
+
+
+@pytest.mark.parametrize("missing", [False, True])
+def test_sandwich_is_x_normal_x(missing):
+    """``sandwich(X, w)`` = X^T J^T W J X without the N x N matrix, both Jacobian types, and in
+    chunks of views (a chunk of one view here)."""
+    from lenscal.estimation.lm import BlockJacobian
+    import lenscal.methods.refine as refine_module
+    q_views, p3, m, K, rv, tv = _problem(missing)
+    masks = [np.all(np.isfinite(q), 1) for q in q_views]
+    prob = _PaddedProblem(q_views, p3, masks, m.centre)
+    P = len(m.theta)
+    tr, st, r = _residual(prob, K, m, rv, tv)
+    rng = np.random.default_rng(3)
+    extra = rng.normal(size=(2, 4 + P + 18))
+    Jp = prob.jacobian(K, rv, m, np.eye(P), tr, st, extra)
+    Jd = Jp.toarray()
+    counts = [int(ok.sum()) for ok in masks]
+    starts = 2 * np.concatenate([[0], np.cumsum(counts)])
+    ng = 4 + P
+    Jb = BlockJacobian(Jd[:starts[-1], :ng], np.concatenate(
+        [Jd[starts[j]:starts[j + 1], ng + 6 * j: ng + 6 * j + 6] for j in range(3)]), starts, extra)
+    X = rng.normal(size=(Jd.shape[1], 5))
+    for w in (None, rng.uniform(0.1, 1.0, len(Jd))):
+        ww = np.ones(len(Jd)) if w is None else w
+        ref = X.T @ (Jd.T * ww) @ Jd @ X
+        for jac in (Jp, Jb):
+            np.testing.assert_allclose(jac.sandwich(X, w), ref, rtol=1e-10, atol=1e-10 * np.abs(ref).max())
+        chunked = refine_module.PRODUCT_ELEMENTS
+        try:
+            refine_module.PRODUCT_ELEMENTS = 1  # one view per chunk
+            np.testing.assert_allclose(Jp.sandwich(X, w), ref, rtol=1e-10, atol=1e-10 * np.abs(ref).max())
+            A, _ = Jp.normal(np.concatenate([r, np.zeros(2)]), w)
+            np.testing.assert_allclose(A, (Jd.T * ww) @ Jd, rtol=1e-11, atol=1e-9 * np.abs(A).max())
+        finally:
+            refine_module.PRODUCT_ELEMENTS = chunked

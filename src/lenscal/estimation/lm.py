@@ -36,10 +36,12 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
 from .._runtime import staged, step
+from .arrow import ArrowNormal
 from ..errors import InputError
 
 __all__ = ["LMResult", "levenberg_marquardt", "batched_levenberg_marquardt", "LOSSES", "robust_loss",
-           "solve_normal", "solve_arrow", "BlockJacobian", "add_dense_rows"]
+           "solve_normal", "solve_arrow", "arrow_inverse_columns", "BlockJacobian", "add_dense_rows",
+           "dense_rows_sandwich"]
 
 LOSSES = ("linear", "huber", "cauchy")
 
@@ -72,8 +74,9 @@ def add_dense_rows(A, g, E, r, w=None):
     if E is None:
         return
     Ew = E.T if w is None else E.T * w
-    A += Ew @ E
     g += Ew @ r
+    cols = np.flatnonzero(np.any(E != 0, axis=0))  # the columns the rows touch (priors: a few)
+    A[np.ix_(cols, cols)] += Ew[cols] @ E[:, cols]  # no N x N temporary
 
 
 @dataclass(frozen=True)
@@ -120,6 +123,21 @@ class BlockJacobian:
         add_dense_rows(A, g, self.extra, r[M:], None if w is None else w[M:])
         return A, g
 
+    def sandwich(self, X, w=None) -> np.ndarray:
+        """``X^T J^T W J X`` (k, k) for a dense ``X`` (ng + nb V, k), block by block: the
+        N x N normal matrix is never formed. ``w`` per-residual weights (the dense rows' too) or None."""
+        M = self.G.shape[0]
+        ng, nb, V = self.G.shape[1], self.L.shape[1], len(self.starts) - 1
+        Xg = X[:ng]
+        Xl = X[ng:].reshape(V, nb, -1)
+        out = np.zeros((X.shape[1], X.shape[1]))
+        ww = np.ones(M) if w is None else w[:M]
+        for j in range(V):
+            sl = slice(self.starts[j], self.starts[j + 1])
+            Y = self.G[sl] @ Xg + self.L[sl] @ Xl[j]
+            out += (Y.T * ww[sl]) @ Y
+        return out + dense_rows_sandwich(self.extra, X, None if w is None else w[M:])
+
     def block_gradients(self, r, w=None) -> np.ndarray:
         """(V, ng + nb V): row j is ``J^T W_j r`` over block j's residuals only (the dense rows
         excluded), ``w`` per-residual weights or None: each block's score, for a clustered
@@ -147,6 +165,14 @@ class BlockJacobian:
         return J if self.extra is None else np.vstack([J, self.extra])
 
 
+def dense_rows_sandwich(E, X, w):
+    """``X^T E^T W E X`` of dense rows ``E`` (None: zero)."""
+    if E is None or not len(E):
+        return 0.0
+    Y = E @ X
+    return (Y.T * (1.0 if w is None else w)) @ Y
+
+
 def robust_loss(z, loss):
     """``rho(z)`` and ``rho'(z)`` of ``loss`` ("linear", "huber", "cauchy") for squared, scaled
     residuals ``z = |r|^2 / f_scale^2 >= 0``; ``rho'`` is the iteratively-reweighted weight."""
@@ -172,6 +198,8 @@ def _cost_weights(r, loss, f_scale, group):
 def solve_normal(A, b):
     """Solve the symmetric positive (semi)definite system ``A x = b``; dense Cholesky or sparse LU
     with a minimum-degree ordering. Returns None when the system is singular."""
+    if isinstance(A, ArrowNormal):
+        return A.solve(b)
     if sp.issparse(A):
         try:
             lu = spla.splu(sp.csc_matrix(A), permc_spec="MMD_AT_PLUS_A",
@@ -191,32 +219,44 @@ def solve_arrow(A, b, ng, block, *, min_size=1000):
     """:func:`solve_normal` for an arrow-shaped ``A``: ``ng`` global unknowns first, then blocks of
     ``block`` unknowns coupled only to the global ones (a calibration's views). The blocks are
     eliminated (batched ``block``-square solves) and only the ``ng``-square Schur complement is
-    factored: O(V) work instead of the dense Cholesky's O(V^3) (750 views: 4510 unknowns). Below
+    factored: O(V) work instead of the dense Cholesky's O(V^3) (750 views: 4510 unknowns). An
+    :class:`lenscal.estimation.arrow.ArrowNormal` is solved by its blocks; a dense ``A`` below
     ``min_size`` unknowns, or when the solution does not satisfy ``A x = b`` (the shape was not an
-    arrow), the dense solve."""
+    arrow), by the dense solve."""
+    if isinstance(A, ArrowNormal):
+        return A.solve(b)
     N = len(b)
     V = (N - ng) // block
     if N < min_size or ng + V * block != N or sp.issparse(A):
         return solve_normal(A, b)
-    at = ng + block * np.arange(V)[:, None] + np.arange(block)  # (V, block): each block's unknowns
-    D = A[at[:, :, None], at[:, None, :]]  # (V, block, block), gathered without copying A
-    C = A[:ng, ng:].reshape(ng, V, block).transpose(1, 0, 2)    # (V, ng, block)
-    bl = b[ng:].reshape(V, block)
-    try:
-        X = np.linalg.solve(D, np.concatenate([C.transpose(0, 2, 1), bl[:, :, None]], axis=2))
-        S = A[:ng, :ng] - np.einsum("vgk,vkh->gh", C, X[:, :, :ng])
-        rhs = b[:ng] - np.einsum("vgk,vk->g", C, X[:, :, ng])
-        xg = scipy.linalg.cho_solve(scipy.linalg.cho_factor(S, check_finite=False), rhs, check_finite=False)
-    except (np.linalg.LinAlgError, ValueError):
-        return None
-    xl = X[:, :, ng] - np.einsum("vkg,g->vk", X[:, :, :ng], xg)
-    x = np.concatenate([xg, xl.ravel()])
-    if not np.all(np.isfinite(x)):
+    x = ArrowNormal.from_dense(A, ng, block).solve(b)
+    if x is None:
         return None
     scale = np.abs(np.diag(A)).max() * max(np.abs(x).max(), 1e-300) + np.abs(b).max()  # |A_ij| <= max diag
     if np.abs(A @ x - b).max() > 1e-6 * scale:
         return solve_normal(A, b)
     return x
+
+
+def arrow_inverse_columns(A, ng, block, *, min_size=1000):
+    """The first ``ng`` columns of ``A^-1`` (N, ng) for an arrow-shaped ``A`` (as
+    :func:`solve_arrow`; :meth:`lenscal.estimation.arrow.ArrowNormal.inverse_columns`), O(V) work
+    and memory; a dense ``A`` below ``min_size`` unknowns (or not an arrow) by the dense solve. A
+    singular ``A`` -> the pseudo-inverse's columns."""
+    N = len(A)
+    V = (N - ng) // block
+    arrow = A if isinstance(A, ArrowNormal) and A.ng == ng else None
+    if arrow is None and isinstance(A, np.ndarray) and N >= min_size and ng + V * block == N:
+        arrow = ArrowNormal.from_dense(A, ng, block)
+    if arrow is not None:
+        X = arrow.inverse_columns()
+        if X is not None:
+            return X
+    A = np.asarray(A)
+    try:
+        return np.linalg.solve(A, np.eye(N, ng))
+    except np.linalg.LinAlgError:
+        return np.linalg.pinv(A)[:, :ng]
 
 
 def _normal(J, r, w):
@@ -248,15 +288,23 @@ def _prepare(J, r, w):
 
 
 def _diag(A):
-    return A.diagonal() if sp.issparse(A) else np.diag(A).copy()
+    return A.diagonal() if sp.issparse(A) or isinstance(A, ArrowNormal) else np.diag(A).copy()
 
 
-def _add_diag(A, d):
+def _damped_solve(solve, A, d, b):
+    """``solve(A + diag(d), b)``; a dense ``A`` is damped in place and its diagonal restored
+    exactly afterwards (no second N x N matrix: at 750 views that is 160 MB)."""
     if sp.issparse(A):
-        return (A + sp.diags(d)).tocsc()
-    B = A.copy()
-    B[np.diag_indices_from(B)] += d
-    return B
+        return solve((A + sp.diags(d)).tocsc(), b)
+    if isinstance(A, ArrowNormal):
+        return solve(A.damped(d), b)
+    di = np.diag_indices_from(A)
+    keep = A[di].copy()
+    A[di] += d
+    try:
+        return solve(A, b)
+    finally:
+        A[di] = keep
 
 
 def _check_number(v, name, *, strictly_positive):
@@ -371,7 +419,7 @@ def levenberg_marquardt(residual, x0, *, loss="linear", f_scale=1.0, loss_group=
             except (np.linalg.LinAlgError, ValueError):
                 pass
         if not aug:
-            dx = J.damped_solve(lam * D, -g) if A is None else solve(_add_diag(A, lam * D), -g)
+            dx = J.damped_solve(lam * D, -g) if A is None else _damped_solve(solve, A, lam * D, -g)
             if shrink_on_reject and rejected_norm is not None and A is not None:
                 # after a rejection, raise the damping until the step is at most half as long (in
                 # the D-norm) as the rejected one: solves only, no trial evaluations of nearly the
@@ -379,7 +427,7 @@ def levenberg_marquardt(residual, x0, *, loss="linear", f_scale=1.0, loss_group=
                 while dx is not None and _dnorm(dx, D) > 0.5 * rejected_norm and lam < 1e16:
                     lam *= nu
                     nu *= 2
-                    dx = solve(_add_diag(A, lam * D), -g)
+                    dx = _damped_solve(solve, A, lam * D, -g)
         rejected_norm = None
         if dx is None:
             lam *= nu

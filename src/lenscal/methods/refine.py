@@ -18,7 +18,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..estimation.lm import BlockJacobian, add_dense_rows, levenberg_marquardt, robust_loss
+from ..estimation.lm import (BlockJacobian, add_dense_rows, arrow_inverse_columns, dense_rows_sandwich,
+                             levenberg_marquardt, robust_loss)
+from ..estimation.arrow import ArrowNormal
 from ..estimation.pinhole import project_views, rodrigues, rotation_left_jacobian
 from ..errors import EstimationError
 from ..models import DistortionModel
@@ -158,6 +160,10 @@ def _apply_parameter_jacobian(Gt, T, out):
         out[:, i] = acc
 
 
+ARROW_MIN_UNKNOWNS = 1000  # from this many unknowns (~165 views) the normal matrix is kept by its blocks
+PRODUCT_ELEMENTS = 4_000_000  # the padded Jacobian's weighted products over this many entries of H at a time (32 MB)
+
+
 @dataclass(frozen=True)
 class _PaddedJacobian:
     """``[G | blockdiag(L_j)]`` of :class:`_PaddedProblem` (plus dense ``extra`` rows at the end)
@@ -185,30 +191,64 @@ class _PaddedJacobian:
     def normal(self, r, w=None):
         """``(J^T W J, J^T W r)``; ``r`` is the compact residual of the state this Jacobian was
         taken at (its padded copy is used), ``w`` per-residual weights (compact) or None."""
-        V, ng, n = self.problem.V, self.ng, self.problem.n
-        H = self.H.reshape(V, ng + 6, 2 * n)
+        V, ng = self.problem.V, self.ng
         M = self.problem.n_res
-        Hw = H
-        if w is not None:
-            if self.problem.full:
-                wp = w[:M].reshape(V, n, 2).transpose(0, 2, 1).reshape(V, 1, 2 * n)
-            else:
-                wp = np.zeros(V * 2 * n)
-                wp[self.problem.gather] = w[:M]
-                wp = wp.reshape(V, 1, 2 * n)
-            Hw = H * wp
-        B = Hw @ H.transpose(0, 2, 1)  # (V, ng + 6, ng + 6): [[G G', G L'], [L G', L L']] per view
-        b = (Hw @ self.r_pad.reshape(V, 2 * n, 1))[..., 0]  # (V, ng + 6)
+        B, b = self._view_products(w)  # (V, ng + 6, ng + 6): [[G G', G L'], [L G', L L']] per view
         N = ng + 6 * V
+        g = np.concatenate([b[:, :ng].sum(0), b[:, ng:].ravel()])
+        if N >= ARROW_MIN_UNKNOWNS:  # by its blocks: memory of the views, not of their square
+            A = ArrowNormal(B[:, :ng, :ng].sum(0), B[:, :ng, ng:], B[:, ng:, ng:])
+            try:
+                A.add_rows(self.extra, g, r[M:], None if w is None else w[M:])
+                return A, g
+            except ValueError:  # rows that couple the views: dense after all
+                pass
         A = np.zeros((N, N))
         A[:ng, :ng] = B[:, :ng, :ng].sum(0)
         A[:ng, ng:] = B[:, :ng, ng:].transpose(1, 0, 2).reshape(ng, 6 * V)
         A[ng:, :ng] = A[:ng, ng:].T
         at = ng + 6 * np.arange(V)[:, None] + np.arange(6)  # (V, 6): each view's pose unknowns
         A[at[:, :, None], at[:, None, :]] = B[:, ng:, ng:]  # the block diagonal, without a (6V)^2 temporary
-        g = np.concatenate([b[:, :ng].sum(0), b[:, ng:].ravel()])
         add_dense_rows(A, g, self.extra, r[M:], None if w is None else w[M:])
         return A, g
+
+    def _view_products(self, w, with_b=True):
+        """Each view's ``H_j W H_j^T`` (V, ng + 6, ng + 6) and ``H_j W r_j`` (V, ng + 6) (None
+        without ``with_b``), over chunks of views: the weighted copy of ``H`` is a chunk's."""
+        V, ng, n = self.problem.V, self.ng, self.problem.n
+        H = self.H.reshape(V, ng + 6, 2 * n)
+        wp = None if w is None else self._padded_weights(w)
+        rp = self.r_pad.reshape(V, 2 * n, 1)
+        B = np.empty((V, ng + 6, ng + 6))
+        b = np.empty((V, ng + 6)) if with_b else None
+        step = max(1, PRODUCT_ELEMENTS // H[0].size)
+        for i in range(0, V, step):
+            Hc = H[i:i + step]
+            Hw = Hc if wp is None else Hc * wp[i:i + step, None, :]
+            np.matmul(Hw, Hc.transpose(0, 2, 1), out=B[i:i + step])
+            if with_b:
+                b[i:i + step] = (Hw @ rp[i:i + step])[..., 0]
+        return B, b
+
+    def _padded_weights(self, w):
+        """Per-residual weights ``w`` (compact, the LM's order) as (V, 2n) padded (0 where missing)."""
+        V, n, M = self.problem.V, self.problem.n, self.problem.n_res
+        if self.problem.full:
+            return w[:M].reshape(V, n, 2).transpose(0, 2, 1).reshape(V, 2 * n)
+        wp = np.zeros(V * 2 * n)
+        wp[self.problem.gather] = w[:M]
+        return wp.reshape(V, 2 * n)
+
+    def sandwich(self, X, w=None) -> np.ndarray:
+        """``X^T J^T W J X`` (k, k) for a dense ``X`` (ng + 6 V, k) from each view's own block
+        ``H_j W H_j^T``: the N x N normal matrix is never formed (as
+        :meth:`lenscal.estimation.lm.BlockJacobian.sandwich`)."""
+        V, ng = self.problem.V, self.ng
+        B, _ = self._view_products(w, with_b=False)  # (V, ng + 6, ng + 6)
+        Y = np.concatenate([np.broadcast_to(X[:ng], (V,) + X[:ng].shape),
+                            X[ng:].reshape(V, 6, -1)], axis=1)  # (V, ng + 6, k): each view's rows of X
+        out = np.einsum("vik,vij,vjl->kl", Y, B, Y, optimize=True)
+        return out + dense_rows_sandwich(self.extra, X, None if w is None else w[self.problem.n_res:])
 
     def block_gradients(self, r, w=None) -> np.ndarray:
         """(V, ng + 6 V): row j is ``J^T W_j r`` over view j's residuals only (the dense rows
@@ -217,14 +257,7 @@ class _PaddedJacobian:
         H = self.H.reshape(V, ng + 6, 2 * n)
         rp = self.r_pad.reshape(V, 2 * n)
         if w is not None:
-            M = self.problem.n_res
-            if self.problem.full:
-                wp = w[:M].reshape(V, n, 2).transpose(0, 2, 1).reshape(V, 2 * n)
-            else:
-                wp = np.zeros(V * 2 * n)
-                wp[self.problem.gather] = w[:M]
-                wp = wp.reshape(V, 2 * n)
-            rp = rp * wp
+            rp = rp * self._padded_weights(w)
         b = (H @ rp[:, :, None])[..., 0]  # (V, ng + 6)
         out = np.zeros((V, ng + 6 * V))
         out[:, :ng] = b[:, :ng]
@@ -387,8 +420,8 @@ def refine_full(q_views, p_board, model: DistortionModel, K, rvecs, tvecs, *, im
         diag["centre_prior"] = {"about": prior_about, "weight": cache["w"],
                                 "sigma_px": None if centre_sigma is None else float(centre_sigma)}
     # uncertainty of (fx, fy, cx, cy, free theta): poses eliminated, internal -> theta parameters
-    A = np.asarray(res.normal_matrix)
-    S = _schur_theta(A, 4 + nf, V, block=6)
+    A = res.normal_matrix
+    S = A.schur() if isinstance(A, ArrowNormal) else _schur_theta(A, 4 + nf, V, block=6)
     T = np.eye(4 + nf)
     T[4:, 4:] = theta_jac(res.x[4:4 + nf])[free]
     Ti = np.linalg.inv(T)
@@ -419,7 +452,7 @@ def _view_noise_uncertainty(residual, res, T, names, starts, counts, dof, loss="
     M = 2 * int(np.sum(counts))
     if loss == "linear":
         w = np.ones(len(r))
-        A = np.asarray(res.normal_matrix)
+        A = res.normal_matrix
     else:  # per corner (the loss groups the two coordinates), as the LM's
         z = (r * r).reshape(-1, 2).sum(1) / f_scale ** 2
         _, d1 = robust_loss(z, loss)
@@ -433,24 +466,19 @@ def _view_noise_uncertainty(residual, res, T, names, starts, counts, dof, loss="
     s2 = e / np.add.reduceat(w2, starts[:-1]) * (M / dof)
     sigma2 = float(np.sum(e) / np.sum(w2) * (M / dof))
     v = np.concatenate([np.repeat(s2, 2 * counts) * w2, np.full(len(r) - M, sigma2) * w[M:] ** 2])
-    meat, _ = jac.normal(r, v)
     ng = T.shape[0]
-    try:
-        X = np.linalg.solve(A, np.eye(len(A))[:, :ng])  # the first ng columns of A^-1
-    except np.linalg.LinAlgError:
-        X = np.linalg.pinv(A)[:, :ng]
-    C = T @ (X.T @ meat @ X) @ T.T
+    X = arrow_inverse_columns(A, ng, 6)  # the first ng columns of A^-1, the views' poses eliminated
+    C = T @ jac.sandwich(X, v) @ T.T  # X^T (J^T V J) X, view by view
     std = np.sqrt(np.clip(np.diag(C), 0, None))
     d = np.where(std > 0, std, 1)
     out = {"names": list(names), "std": std.tolist(), "correlation": (C / np.outer(d, d)).tolist(),
            "sigma_px": np.sqrt(s2).tolist(), "noise": "per view (sandwich)", "loss": loss}
     # views as clusters: the score of each view's residuals summed before squaring, so that any
     # correlation of a view's corner errors (real data: 0.1-0.8 between neighbours) counts
-    meat_c = jac.normal(r, np.concatenate([np.zeros(M), np.full(len(r) - M, sigma2) * w[M:] ** 2]))[0]
-    scores = jac.block_gradients(r, w)  # (V, n): each view's score
-    meat_c += scores.T @ scores
-    meat_c *= len(counts) / max(len(counts) - 1, 1)
-    Cc = T @ (X.T @ meat_c @ X) @ T.T
+    scores = jac.block_gradients(r, w) @ X  # (V, ng): each view's score, mapped
+    meat_c = jac.sandwich(X, np.concatenate([np.zeros(M), np.full(len(r) - M, sigma2) * w[M:] ** 2]))
+    meat_c = (meat_c + scores.T @ scores) * (len(counts) / max(len(counts) - 1, 1))
+    Cc = T @ meat_c @ T.T
     sc = np.sqrt(np.clip(np.diag(Cc), 0, None))
     dc = np.where(sc > 0, sc, 1)
     clustered = {"names": list(names), "std": sc.tolist(), "correlation": (Cc / np.outer(dc, dc)).tolist(),

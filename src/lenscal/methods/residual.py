@@ -42,6 +42,9 @@ MIN_FIELD_GAIN_PX = 1e-3  # and by this much (px): on noise-free data both are r
 MIN_RESIDUALS_PER_COEFF = 10
 
 
+FOLD_ENTRIES = 3_000_000  # the held-out solves take this many matrix entries at a time (~24 MB)
+
+
 def default_cells(image_size, nx=8) -> tuple[int, int]:
     """``nx`` cells along u, as many along v as keep them about square (at least 3)."""
     w, h = image_size
@@ -94,10 +97,16 @@ def _fold_energies(vb, A_pen, b_pen, fold_of, n_folds):
 
     D_all = solve(S_all, b_all)
     train = float(np.sum(vb.e + 2 * b_v @ D_all + np.einsum("i,vij,j->v", D_all, S_v, D_all)))
-    S_f = np.stack([S_all - S_v[fold_of == k].sum(0) for k in range(n_folds)])
-    b_f = np.stack([b_all - b_v[fold_of == k].sum(0) for k in range(n_folds)])
-    D_k = solve(S_f, b_f)[fold_of]
-    held = vb.e + 2 * np.einsum("vi,vi->v", b_v, D_k) + np.einsum("vi,vij,vj->v", D_k, S_v, D_k)
+    held = np.empty(len(S_v))
+    step = max(1, FOLD_ENTRIES // S_all.size)  # folds at a time: each holds a field-sized matrix
+    for k0 in range(0, n_folds, step):
+        ks = range(k0, min(k0 + step, n_folds))
+        S_f = np.stack([S_all - S_v[fold_of == k].sum(0) for k in ks])
+        b_f = np.stack([b_all - b_v[fold_of == k].sum(0) for k in ks])
+        sel = (fold_of >= k0) & (fold_of < k0 + step)
+        D_k = solve(S_f, b_f)[fold_of[sel] - k0]
+        held[sel] = (vb.e[sel] + 2 * np.einsum("vi,vi->v", b_v[sel], D_k)
+                     + np.einsum("vi,vij,vj->v", D_k, S_v[sel], D_k))
     return np.maximum(held, 0.0), max(train, 0.0)
 
 

@@ -217,21 +217,29 @@ def _prior_terms(names, x, weight):
     return A, b
 
 
-BLOCK_CORNERS = 100_000  # view_blocks over this many corners at a time: its memory is that of a chunk
+# view_blocks over chunks of views of at most this many (corner x parameter) entries: 100k
+# corners of the paper's model (~20 parameters), 10k of a residual field (~210): its memory is
+# that of a chunk (~0.3 GB), not of every view
+BLOCK_ENTRIES = 2_000_000
 
 
 def _view_blocks(obs, rich, rf):
     """:func:`view_blocks` of ``rich`` at ``rf``, computed over chunks of views (exact: each view's
     block is its own), so that its Jacobians take the memory of a chunk, not of every view."""
     qs = [v.corners for v in obs.views]
-    step = max(1, BLOCK_CORNERS // obs.board.size)
+    step = max(1, BLOCK_ENTRIES // (obs.board.size * (10 + len(rich.theta))))
     rv, tv = np.asarray(rf.rvecs, float), np.asarray(rf.tvecs, float)
-    parts = [view_blocks(qs[i:i + step], obs.board.object_points(), rich, rf.K, rv[i:i + step], tv[i:i + step])
-             for i in range(0, len(qs), step)]
-    if len(parts) == 1:
-        return parts[0]
-    return ViewBlocks(parts[0].names, *(np.concatenate([getattr(p, f) for p in parts])
-                                        for f in ("e", "b", "S", "n")))
+    out = None
+    for i in range(0, len(qs), step):
+        part = view_blocks(qs[i:i + step], obs.board.object_points(), rich, rf.K, rv[i:i + step], tv[i:i + step])
+        if i == 0 and len(qs) <= step:
+            return part
+        if out is None:  # filled chunk by chunk: no second copy of the (V, ng, ng) blocks
+            out = ViewBlocks(part.names, *(np.empty((len(qs),) + getattr(part, f).shape[1:], getattr(part, f).dtype)
+                                           for f in ("e", "b", "S", "n")))
+        for f in ("e", "b", "S", "n"):
+            getattr(out, f)[i:i + step] = getattr(part, f)
+    return out
 
 
 def _score_family(obs, rf, family, fold_of, n_folds, with_cv):

@@ -65,6 +65,9 @@ def _difference_rows(nu, nv):
     return np.vstack(rows)
 
 
+CLOSED_FORM_POINTS = 50_000  # the closed form builds the dense basis (m, n) of this many points at a time
+
+
 class SplineModel(XYAssembledModel):
     """Parametric base + tensor cubic B-spline residual field, closed form distorted -> ideal.
 
@@ -278,20 +281,23 @@ class SplineModel(XYAssembledModel):
         kept): ``S (x_out - g_base(x_in)) = S F(q_in)`` with :meth:`penalty_rows`, by its normal
         equations (sparse basis: one (m, m) product)."""
         S, c = self.scale, self.centre
-        q_in = c + S * np.asarray(x_in, float)
-        target = c + S * np.asarray(x_out, float)
-        ub = self.base_model.forward(q_in)
-        _, _, B = self.field_xy(q_in[:, 0], q_in[:, 1], 2, values=False)
         if self.n_base:
             raise NotImplementedError("the closed form fits the field on a fixed base (free_base false)")
-        m = B.shape[0]
-        Bf = B.reshape(m, -1)
-        BB = Bf @ Bf.T  # the field's basis is shared by both components
+        q_in = c + S * np.asarray(x_in, float)
+        target = c + S * np.asarray(x_out, float)
+        m = self.shape[0] * self.shape[1]
+        BB = np.zeros((m, m))  # the field's basis is shared by both components
+        Br = np.zeros((2, m))
+        for i in range(0, len(q_in), CLOSED_FORM_POINTS):  # the dense basis of a chunk of points at a time
+            q = q_in[i:i + CLOSED_FORM_POINTS]
+            _, _, B = self.field_xy(q[:, 0], q[:, 1], 2, values=False)
+            rhs = (target[i:i + CLOSED_FORM_POINTS] - self.base_model.forward(q)).T  # (2, n) px
+            BB += B @ B.T
+            Br += rhs @ B.T
         A = self.penalty_matrix()[:, :2 * m]
         N = A.T @ A
-        g = A.T @ np.zeros(len(A))
-        rhs = (target - ub).T  # (2, n) px
+        g = np.zeros(2 * m)
         for k in range(2):
             N[k * m:(k + 1) * m, k * m:(k + 1) * m] += S[k] ** 2 * BB
-            g[k * m:(k + 1) * m] += S[k] * (Bf @ rhs[k])
+            g[k * m:(k + 1) * m] += S[k] * Br[k]
         return np.linalg.solve(N, g)  # the penalty's gauge and smoothness rows make N positive definite
