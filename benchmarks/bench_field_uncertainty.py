@@ -105,6 +105,10 @@ def simulation(a):
 def forced_options(calib):
     """The options forcing the model ``calib`` chose (family and configuration)."""
     m = calib.distortion
+    if m.name == "spline":  # the residual field forced on its base, the base's configuration forced
+        base = m.config["base"]
+        return dict(model=base, residual="spline", residual_cells=tuple(m.config["cells"]),
+                    **{k: v for k, v in m.config["base_config"].items() if k in FAMILY_KEYS[base]})
     return dict(model=m.name, **{k: m.config[k] for k in FAMILY_KEYS[m.name] if k in m.config})
 
 
