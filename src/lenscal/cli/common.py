@@ -260,12 +260,15 @@ def selection_lines(selection: dict, limit: int = 6) -> list[str]:
     chosen = [r for r in rows if r.get("chosen")]
     shown = sorted((r for r in rows if not r.get("chosen") and r.get("one_to_one") is not False), key=err)[:limit]
     rejected = [r for r in rows if r.get("one_to_one") is False]
+    outer = any(r.get("extrapolation_rms_px") is not None for r in rows)  # the wide-lens tie-break ran
     out = [f"model selection: {selection.get('criterion', '')}",
-           f"  {'model':42s} {'coeffs':>6s}  {'held-out RMS px':>15s}"]
+           f"  {'model':42s} {'coeffs':>6s}  {'held-out RMS px':>15s}" + (f"  {'outer corners px':>16s}" if outer else "")]
     for r in sorted(chosen + shown, key=err):
         mark = "  <- chosen" if r.get("chosen") else ""
         v = err(r)
-        out.append(f"  {r['model']:42s} {r['coefficients']:6d}  {v:15.5f}{mark}")
+        x = r.get("extrapolation_rms_px")
+        col = (f"  {x:16.5f}" if x is not None else f"  {'':16s}") if outer else ""
+        out.append(f"  {r['model']:42s} {r['coefficients']:6d}  {v:15.5f}{col}{mark}")
     if rejected:
         out.append(f"  ({len(rejected)} candidate(s) rejected: not one-to-one over the image, e.g. "
                    f"{rejected[0]['model']}: {rejected[0].get('rejected', '')})")

@@ -1,8 +1,8 @@
 """Choosing the distortion model from the data (hmldc's default, ``model="auto"``).
 
 Candidates are the members of three families, each nested in its richest configuration:
-polynomial (radial 0-6, tangential, prism), rational (num 0-3 over den 1-3, tangential, prism)
-and fisheye (radial 0-4, tangential). Each candidate is scored by its **held-out reprojection
+polynomial (radial 0-6, tangential, prism), rational (num 0-3 over den 1-3, with or without the
+tangential terms, prism) and fisheye (radial 0-4, with or without the tangential terms). Each candidate is scored by its **held-out reprojection
 error** in leave-one-view-out cross-validation: for every view, the candidate's parameters
 fitted without it, the view re-posed with them, its residuals in the distorted image pooled over
 all views (per-view sums of squares kept for the standard errors).
@@ -17,15 +17,23 @@ tests compare it with exact refits.
 Parsimony: a local search along each family's ladder from its base member (polynomial: the
 paper's radial 2 with tangential terms; rational 1/2; fisheye radial 3). At every fitted member all
 members are scored about its fit; the search fits the unvisited neighbour of a fitted member (one
-coefficient more or less, the thin prism) that looks better than the current choice, simpler
-ones first (the rule below can only choose a member that was fitted), and scores it at its own fit; in the wide families, whose base members are richer
-than many lenses need, it also fits simpler neighbours the margin does not reject. The choice
+coefficient more or less, the thin prism; in the wide families also the tangential terms, and
+for the rational both orders at once) that looks better than the current choice, simpler
+ones first (the rule below can only choose a member that was fitted), and scores it at its own
+fit; in the wide families, whose base members are richer than many lenses need, it also fits
+simpler neighbours the margin does not reject, and a neighbour whose estimate is not one-to-one
+(its own fit may be: started from the closed form on its neighbour's fit when the estimate is
+beyond the corners' reach). The choice
 among the members fitted so far (:func:`_choose`) is the simplest unless a richer one is better by
 more than ``K_SE`` standard errors of the per-view differences; among members with as many
 coefficients, the fisheye family's first on a wide lens (held-out views cannot see the image
 corners, where the families part; a fisheye lens's projection is that family's), the polynomial's
 otherwise. The families' choices then compete the same way, except that on a wide lens the
-fisheye family's choice stands unless another family's is better by the margin. Only candidates whose undistortion is
+wide families' choice (fisheye or rational, by the same rule between them) stands unless the
+polynomial's is better by the margin; and among the wide families' members the cross-validation
+does not rank below that choice by the margin, the one that extrapolates best from the inner
+corners to the outer ones is taken (:mod:`lenscal.methods.extrapolation`): held-out views cannot
+see the image corners, where wide models part. Only candidates whose undistortion is
 one-to-one over the whole image (:func:`lenscal.models.one_to_one.check_one_to_one`; coarse while
 searching, dense for the pick) may be chosen. Fewer views than ``MIN_CV_VIEWS`` (6; leave-one-out
 on 3-4 training views is too noisy to rank models): the Bayesian information criterion on the
@@ -48,6 +56,7 @@ from ..errors import EstimationError
 from ..models import make_model
 from ..models.one_to_one import OneToOne, check_one_to_one
 from .common import fit_full, model_template, refine
+from .extrapolation import INNER_QUANTILE, outer_energies, split_inner_outer
 from .fit import _valley_parameterisation, fit_closed_form
 from .refine import ViewBlocks, view_blocks
 
@@ -90,18 +99,20 @@ def data_half_angle(obs, rf) -> float:
 
 def ladder(family) -> list[dict]:
     """Every configuration of ``family`` scored, simplest first: the radial (numerator,
-    denominator) orders, the thin prism or not, always with the tangential terms (with the centre
-    free they cost nothing measurable where the lens has none, and a lens with some needs them:
-    the flat centre/tangential valley makes their need invisible to held-out errors), and the
-    polynomial's identity."""
+    denominator) orders, the thin prism or not, and the polynomial's identity. The polynomial
+    always with the tangential terms (with the centre free they cost nothing measurable on the
+    paper's lenses where the lens has none, and a lens with some needs them: the flat
+    centre/tangential valley makes their need invisible to held-out errors); the wide families
+    with and without them: on a wide lens without decentring they cost 20-40 % of the
+    whole-image field error (simulated division lens, 12 views: rational 0/1 0.016 vs 0.023 px)."""
     if family == "polynomial":
         return [{"radial": 0, "tangential": False, "prism": False}] + [
             {"radial": r, "tangential": True, "prism": q} for r, q in itertools.product(range(1, 7), (False, True))]
     if family == "rational":
-        return [{"num": a, "den": b, "tangential": True, "prism": q}
-                for a, b, q in itertools.product(range(4), range(1, 4), (False, True))]
+        return [{"num": a, "den": b, "tangential": t, "prism": q}
+                for a, b, t, q in itertools.product(range(4), range(1, 4), (True, False), (False, True))]
     if family == "fisheye":
-        return [{"radial": r, "tangential": True} for r in range(5)]
+        return [{"radial": r, "tangential": t} for r, t in itertools.product(range(5), (True, False))]
     raise ValueError(f"no ladder for family {family!r}")
 
 
@@ -119,8 +130,14 @@ def neighbours(family, config) -> list[dict]:
             out.append(dict(c, **{name: c[name] + 1}))
         if c[name] > lo:
             out.append(dict(c, **{name: c[name] - 1}))
+    if family == "rational":  # both orders at once: the division model 0/1 is two steps from 1/2
+        for d in (1, -1):
+            if 0 <= c["num"] + d <= 3 and 1 <= c["den"] + d <= 3:
+                out.append(dict(c, num=c["num"] + d, den=c["den"] + d))
     if "prism" in c:
         out.append(dict(c, prism=not c["prism"]))
+    if family != "polynomial":  # the wide families with or without the tangential terms
+        out.append(dict(c, tangential=not c["tangential"]))
     if family == "polynomial" and c["radial"] == 1 and not c["prism"]:
         out.append({"radial": 0, "tangential": False, "prism": False})
     return out
@@ -148,6 +165,7 @@ class Candidate:
     one_to_one: object = None                # OneToOne of the checked model
     checked_dense: bool = False              # one_to_one is the dense check of the fitted model
     start_K: np.ndarray | None = None        # its K, linearised (the start of its full fit)
+    outer_sse: np.ndarray | None = None      # (V',) px^2: the extrapolation test's outer-corner energies
     note: str = ""
 
     @property
@@ -168,6 +186,7 @@ class Selection:
     candidates: list
     criterion: str
     notes: list = field(default_factory=list)
+    n_outer: int = 0   # outer corners of the extrapolation test (0: not run)
 
     def table(self, n_corners) -> dict:
         """JSON data for ``diagnostics["model_selection"]``: one row per candidate."""
@@ -182,6 +201,8 @@ class Selection:
                    "fitted": c.fitted is not None, "chosen": c is self.chosen}
             if c.one_to_one is not None and not c.one_to_one.ok:
                 row["rejected"] = c.one_to_one.reason
+            if c.outer_sse is not None:
+                row["extrapolation_rms_px"] = float(np.sqrt(c.outer_sse.sum() / self.n_outer))
             if c.note:
                 row["note"] = c.note
             rows.append(row)
@@ -367,6 +388,21 @@ def _choose(cands, n_obs, with_cv, prefer=None, prefer_first=False):
     return cur
 
 
+def _final_choice(finalists, n_obs, with_cv, wide_lens):
+    """The choice among the families' choices. On a wide lens the wide families' (fisheye,
+    rational) choice, by parsimony between them (the fisheye first among equally many
+    coefficients), stands unless the polynomial's is better by the margin: held-out views cannot
+    see the image corners, where the families part (a polynomial that ties them on the boards
+    extrapolates 20-100x worse there on a simulated fisheye); otherwise parsimony among all, the
+    polynomial first among equals."""
+    wide = [c for c in finalists if c.family != "polynomial"]
+    if not (wide_lens and wide):
+        return _choose(finalists, n_obs, with_cv, "polynomial")
+    first = _choose(wide, n_obs, with_cv, "fisheye")
+    return _choose([first] + [c for c in finalists if c.family == "polynomial"], n_obs, with_cv, first.family,
+                   prefer_first=True)
+
+
 def _admissible(c, obs, observed, dense=False):
     """Is candidate ``c``'s model one-to-one over the whole image? A coarse check (6000 grid
     points) while searching; ``dense`` (the full check of :func:`check_one_to_one`) for the
@@ -471,14 +507,20 @@ def select_model(obs, *, scale="auto", refine_options=None, families=("polynomia
             for m in own.values():
                 here = at[m.key]
                 for c in neighbours(family, m.config):
-                    for _ in range(3):
+                    for step_out in range(3):
                         k = key(c)
                         if k not in here or k in at:
                             break
-                        if _admissible(here[k], obs, observed):
-                            e = here[k]
+                        e = here[k]
+                        ok = _admissible(e, obs, observed)
+                        # in the wide families the neighbour itself is a move even when its estimate
+                        # is not one-to-one (its own fit may well be: the division model's estimate
+                        # about rational 1/2 puts its pole inside the image corner, its fit does
+                        # not); only its own fit is admitted (below)
+                        if ok or (step_out == 0 and family != "polynomial"):
                             if k not in moves or _sse(e, with_cv) < _sse(moves[k][0], with_cv):
                                 moves[k] = (e, m)
+                        if ok:
                             break
                         c = _further(family, m.config, c)
                         if c is None:
@@ -497,17 +539,23 @@ def select_model(obs, *, scale="auto", refine_options=None, families=("polynomia
                 try:  # fit the neighbour in full from its second-order estimate about its fitted neighbour
                     rf_c = fit(family, c.config, start=(c.model, c.start_K, m.fitted.rvecs, m.fitted.tvecs))
                 except EstimationError as e:
-                    c.note = f"its full fit failed: {e}"
-                    c.one_to_one = _NOT_FITTED
-                    at[c.key] = {}
-                    continue
+                    try:  # an estimate beyond the corners' reach: from the closed form on the neighbour's fit
+                        step(describe(family, c.config))
+                        rf_c = fit_from_anchor(obs, family, c.config, m.fitted, scale=scale, **refine_options)
+                    except EstimationError:
+                        c.note = f"its full fit failed: {e}"
+                        c.one_to_one = _NOT_FITTED
+                        at[c.key] = {}
+                        continue
                 visited = (c.key, rf_c)
                 break
             if visited is None:
                 break
             cur_key, cur_rf = visited
+        members[family] = list(own.values())
         return _choose(list(own.values()), n_obs, with_cv) if own else None
 
+    members = {}  # family -> its members fitted in full (admissible)
     reasons = {}
     chosen = {}
     if "polynomial" in families:
@@ -531,22 +579,64 @@ def select_model(obs, *, scale="auto", refine_options=None, families=("polynomia
             reasons[family] = ("no member is one-to-one over the image" +
                                (f" (e.g. {bad[0].name}: {bad[0].one_to_one.reason})" if bad else ""))
     finalists = [c for c in chosen.values() if c is not None]
-    prefer = "fisheye" if wide_lens else "polynomial"
     while finalists:
-        # on a wide lens the fisheye family's choice stands unless another is better by the margin:
-        # held-out views cannot see the image corners, where the families part (a polynomial that
-        # ties it on the boards extrapolates 20-100x worse there on a simulated fisheye)
-        pick = _choose(finalists, n_obs, with_cv, prefer, prefer_first=wide_lens)
+        pick = _final_choice(finalists, n_obs, with_cv, wide_lens)
         if _admissible(pick, obs, observed, dense=True):
             break
         reasons[pick.family] = f"{pick.name}: {pick.one_to_one.reason}"
         finalists = [c for c in finalists if c is not pick]
     if not finalists:
         raise EstimationError("no candidate model is valid: " + "; ".join(f"{f}: {r}" for f, r in reasons.items()))
+    n_outer = 0
+    if wide_lens and with_cv:
+        pick, n_outer = _extrapolation_tie_break(obs, pick, members, n_obs, refine_options, observed, notes)
     for f, r in reasons.items():
         notes.append(f"{f} family: {r}")
     return Selection(refinement=pick.fitted, chosen=pick, candidates=list(table.values()), criterion=criterion,
-                     notes=notes)
+                     notes=notes, n_outer=n_outer)
+
+
+MAX_TIED = 5  # the extrapolation test refits at most this many tied members (the simplest)
+
+
+def _extrapolation_tie_break(obs, pick, members, n_obs, refine_options, observed, notes):
+    """On a wide lens: among the wide families' fitted members that the cross-validation does not
+    rank below ``pick`` by the margin (the :data:`MAX_TIED` simplest), the one extrapolating best
+    to the outer corners (:func:`lenscal.methods.extrapolation.outer_energies`: the lowest energy
+    there; parsimony has had its say in the cross-validation, and richer models have no edge
+    beyond their data). Returns ``(candidate, outer corners)``."""
+    tied = [c for f, cs in members.items() if f != "polynomial" for c in cs
+            if c is pick or not _better(pick, c, n_obs, True)]
+    if pick not in tied:
+        tied.append(pick)
+    tied = sorted(tied, key=lambda c: (c.n_coeffs, c.heldout_sse.sum()))[:MAX_TIED]
+    if pick not in tied:
+        tied[-1] = pick
+    if len(tied) < 2:
+        return pick, 0
+    energies = outer_energies(obs, [c.fitted for c in tied], refine_options)
+    if energies is None:
+        return pick, 0
+    scored = []
+    for c, e in zip(tied, energies):
+        if e is not None:
+            c.outer_sse = e
+            scored.append(c)
+    if len(scored) < 2:
+        return pick, 0
+    inner_obs, outer, _ = split_inner_outer(obs)
+    n_outer = int(outer.sum())
+    cur = min(scored, key=lambda c: (float(c.outer_sse.sum()), c.n_coeffs))
+    if cur is not pick and not _admissible(cur, obs, observed, dense=True):
+        cur = pick
+    def rms(c):
+        return f"{np.sqrt(c.outer_sse.sum() / n_outer):.4f} px" if c.outer_sse is not None else "not scored"
+    notes.append(f"{len(scored)} wide-angle models predict held-out views within the margin: refitted on the "
+                 f"corners within the {INNER_QUANTILE:.0%} quantile of the radius, the one that predicts the "
+                 f"{n_outer} outer corners best is chosen: "
+                 f"{cur.name} ({rms(cur)})" + ("" if cur is pick else f"; cross-validation alone: {pick.name} "
+                                                                     f"({rms(pick)})"))
+    return cur, n_outer
 
 
 def check_support(obs, rf, family, config) -> str | None:

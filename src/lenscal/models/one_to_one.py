@@ -94,8 +94,14 @@ def check_one_to_one(model, image_size, *, observed=None, tol=1e-6, n_points=GRI
     ``observed``: (N, 2) corners (distorted px, NaN ignored) that must lie inside the model's
     domain. ``tol``: round-trip tolerance in pixels. ``n_points``: size of the grid of the
     determinant test (about); ``n_roundtrip``: of the round-trip test (a regular subgrid plus
-    every border point of the grid, where folds begin).
+    every border point of the grid, where folds begin). Overflow and invalid values on the way are
+    what a model that is not one-to-one produces: they are its verdict, not warnings.
     """
+    with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
+        return _check(model, image_size, observed, tol, n_points, n_roundtrip)
+
+
+def _check(model, image_size, observed, tol, n_points, n_roundtrip) -> OneToOne:
     U, V, step = _grid(image_size, n_points)
     q = np.column_stack([U, V])
     w, h = image_size

@@ -669,10 +669,12 @@ def _section_model(c):
         state = "chosen" if r.get("chosen") else ("not one-to-one" if r.get("one_to_one") is False else "")
         name = f"<b>{_esc(r['model'])}</b>" if r.get("chosen") else _esc(r["model"])
         rows.append([name, str(r["coefficients"]), _f(r.get("heldout_rms_px"), ".5f"), _f(r.get("train_rms_px"), ".5f"),
-                     "fitted" if r.get("fitted") else "second order", _esc(state)])
+                     _f(r.get("extrapolation_rms_px"), ".5f"), "fitted" if r.get("fitted") else "second order",
+                     _esc(state)])
     out = _note(f"Chosen: <b>{_esc(sel['chosen'])}</b>, by {_esc(sel['criterion'])}. Only models whose "
                 "undistortion is one-to-one over the whole image may be chosen.")
-    out += _table(["model", "coefficients", "held-out RMS px", "training RMS px", "scored", ""], rows, left=(0, 4, 5))
+    out += _table(["model", "coefficients", "held-out RMS px", "training RMS px", "outer corners RMS px", "scored", ""],
+                  rows, left=(0, 5, 6))
     for n in sel.get("notes", []):
         out += _note(_esc(n))
     return out
