@@ -19,7 +19,7 @@ bring to the calibration (issue 12).
    (a) rendered with blur 0.7 + noise 2 and detected by lenscal, ``--seeds`` pose sets;
    (b) the truth corners plus Gaussian noise sigma 0.1 px (the visible ones), ``--seeds-noise`` sets.
 
-Run: ``python benchmarks/bench_charuco.py [--quick] [--views 24] [--level hard ...] [--no-calib]``;
+Run: ``python benchmarks/bench_charuco.py [--quick] [--views 24] [--level hard ...] [--no-calib | --no-detection]``;
 ``--write-views DIR --views N`` writes N rendered views (hard lens) and their truth for the CLI.
 """
 from __future__ import annotations
@@ -205,6 +205,7 @@ def main():
     ap.add_argument("--seeds", type=int, default=4)
     ap.add_argument("--seeds-noise", type=int, default=20)
     ap.add_argument("--no-calib", action="store_true")
+    ap.add_argument("--no-detection", action="store_true", help="only the calibration tables")
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--write-views", metavar="DIR", help="only write --views rendered views (hard lens) and their truth")
     a = ap.parse_args()
@@ -214,10 +215,11 @@ def main():
     if a.quick:
         a.views, a.repeat, a.seeds, a.seeds_noise = 8, 1, 1, 3
     cv2.setNumThreads(1)
-    print(f"## Detection: {CB!r}, {a.views} views of 640x480 (half cut across an image corner)\n")
-    print("| lens | condition | detector | found (partial views) | wrong >1 px | RMS px | max px | ms/image | x OpenCV |")
-    print("|---|---|---|---|---|---|---|---|---|")
-    for level in a.level:
+    if not a.no_detection:
+        print(f"## Detection: {CB!r}, {a.views} views of 640x480 (half cut across an image corner)\n")
+        print("| lens | condition | detector | found (partial views) | wrong >1 px | RMS px | max px | ms/image | x OpenCV |")
+        print("|---|---|---|---|---|---|---|---|---|")
+    for level in ([] if a.no_detection else a.level):
         for r in detection_table(level, a.views, a.repeat):
             print(f"| {r['level']} | {r['condition']} | {r['detector']} | {100 * r['found']:.1f} % "
                   f"({100 * r['found_partial']:.1f} %) | {r['wrong']} | {r['rms']:.4f} | {r['max']:.3f} | "

@@ -15,7 +15,8 @@ parameters: K, coefficients, centre; exact for a problem linear in them). ``benc
 tests compare it with exact refits.
 
 Parsimony: a local search along each family's ladder from its base member (polynomial: the
-paper's radial 2 with tangential terms; rational 1/2; fisheye radial 3). At every fitted member all
+paper's radial 2 with tangential terms; rational 0/1 with tangential terms, the division model;
+fisheye radial 3). At every fitted member all
 members are scored about its fit; the search fits the unvisited neighbour of a fitted member (one
 coefficient more or less, the thin prism; in the wide families also the tangential terms, and
 for the rational both orders at once) that looks better than the current choice, simpler
@@ -68,7 +69,7 @@ RICHEST = {"polynomial": {"radial": 6, "tangential": True, "prism": True},
            "fisheye": {"radial": 4, "tangential": True}}
 # the member of each family fitted from scratch (its closed form is well conditioned)
 BASE_MEMBER = {"polynomial": {"radial": 2, "tangential": True, "prism": False},
-               "rational": {"num": 1, "den": 2, "tangential": True, "prism": False},
+               "rational": {"num": 0, "den": 1, "tangential": True, "prism": False},
                "fisheye": {"radial": 3, "tangential": True}}
 MIN_CV_VIEWS = 6   # each training split keeps at least 5 views
 MIN_SUPPORT_VIEWS = 4  # a forced model is questioned by leave-one-view-out from 4 views (a warning only)
@@ -488,6 +489,7 @@ def select_model(obs, *, scale="auto", refine_options=None, families=("polynomia
         def key(cfg):
             return (family, tuple(sorted(cfg.items())))
         own = {}      # member key -> its Candidate scored at its own fit
+        tried = []    # every member fitted in full, admissible or not
         at = {}       # member key -> the scores of every member at that fit
         cur_rf, cur_key = rf, key(config)
         for _ in range(MAX_STEPS):
@@ -497,14 +499,18 @@ def select_model(obs, *, scale="auto", refine_options=None, families=("polynomia
             table.update({k: c for k, c in scores.items() if k not in own})
             if _admissible(scores[cur_key], obs, observed):
                 own[cur_key] = table[cur_key] = scores[cur_key]
-            if not own:
+            tried.append(scores[cur_key])
+            if not own and family == "polynomial":
                 return None
-            best = _choose(list(own.values()), n_obs, with_cv)
+            # (a wide family whose members fitted so far all fold searches on from them: a simpler
+            # member may not fold; the division model 0/1 where rational 1/2 folds in the corners)
+            frontier = list(own.values()) or tried
+            best = _choose(frontier, n_obs, with_cv)
             # the unvisited neighbours of every member fitted so far, each scored about the fit it
             # neighbours (the lowest estimate when several); one that is not one-to-one is replaced
             # by the next member in the same direction (a member may fold where the next does not)
             moves = {}
-            for m in own.values():
+            for m in frontier:
                 here = at[m.key]
                 for c in neighbours(family, m.config):
                     for step_out in range(3):
@@ -602,9 +608,9 @@ MAX_TIED = 5  # the extrapolation test refits at most this many tied members (th
 def _extrapolation_tie_break(obs, pick, members, n_obs, refine_options, observed, notes):
     """On a wide lens: among the wide families' fitted members that the cross-validation does not
     rank below ``pick`` by the margin (the :data:`MAX_TIED` simplest), the one extrapolating best
-    to the outer corners (:func:`lenscal.methods.extrapolation.outer_energies`: the lowest energy
-    there; parsimony has had its say in the cross-validation, and richer models have no edge
-    beyond their data). Returns ``(candidate, outer corners)``."""
+    to the outer corners (:func:`lenscal.methods.extrapolation.outer_energies`): the simplest
+    unless another predicts them better by the margin (the lowest energy alone took fisheye
+    radial 1 for a division lens's rational 0/1 on noise). Returns ``(candidate, outer corners)``."""
     tied = [c for f, cs in members.items() if f != "polynomial" for c in cs
             if c is pick or not _better(pick, c, n_obs, True)]
     if pick not in tied:
@@ -626,14 +632,18 @@ def _extrapolation_tie_break(obs, pick, members, n_obs, refine_options, observed
         return pick, 0
     inner_obs, outer, _ = split_inner_outer(obs)
     n_outer = int(outer.sum())
-    cur = min(scored, key=lambda c: (float(c.outer_sse.sum()), c.n_coeffs))
+    cur = scored[0]  # the simplest, replaced by one that predicts the outer corners better by the margin
+    for c in scored[1:]:
+        d = c.outer_sse - cur.outer_sse
+        if d.sum() < -K_SE * np.sqrt(len(d)) * np.std(d, ddof=1):
+            cur = c
     if cur is not pick and not _admissible(cur, obs, observed, dense=True):
         cur = pick
     def rms(c):
         return f"{np.sqrt(c.outer_sse.sum() / n_outer):.4f} px" if c.outer_sse is not None else "not scored"
     notes.append(f"{len(scored)} wide-angle models predict held-out views within the margin: refitted on the "
                  f"corners within the {INNER_QUANTILE:.0%} quantile of the radius, the one that predicts the "
-                 f"{n_outer} outer corners best is chosen: "
+                 f"{n_outer} outer corners best (the simplest unless another is better by the margin) is chosen: "
                  f"{cur.name} ({rms(cur)})" + ("" if cur is pick else f"; cross-validation alone: {pick.name} "
                                                                      f"({rms(pick)})"))
     return cur, n_outer
