@@ -174,6 +174,7 @@ def test_cli_round_trip(views, tmp_path, capsys):
     (["--charuco", "--board", "12x9", "--spacing", "20"], "needs --marker"),
     (["--charuco", "--board", "12", "--marker", "0.5", "--dictionary", "DICT_5X5_100"], "squares with --charuco"),
     (["--board", "11x8", "--marker", "15"], "go with --charuco"),
+    (["--board", "11x8", "--legacy"], "go with --charuco"),
 ])
 def test_cli_bad_options(tmp_path, capsys, extra, msg):
     img = tmp_path / "a.png"
@@ -183,3 +184,31 @@ def test_cli_bad_options(tmp_path, capsys, extra, msg):
         assert main(cmd + extra + ["--no-progress"]) == 2
         err = capsys.readouterr().err.strip()
         assert len(err.splitlines()) == 1 and msg in err, err
+
+
+@pytest.mark.parametrize("rendered_legacy", [False, True])
+def test_the_other_layout_is_refused_and_legacy_accepted(tmp_path, capsys, rendered_legacy):
+    """A board with an even number of rows in OpenCV's legacy layout (or the current one) read
+    with the other layout would give every corner its neighbour's id: refused naming --legacy
+    (exit 2); with the right layout every corner within 0.3 px of the truth of its id."""
+    K, d = _camera()
+    board = CharucoBoard(11, 8, spacing=20, marker=15, dictionary="DICT_5X5_100", unit="mm", legacy=rendered_legacy)
+    poses = charuco_poses(board, K, d, SIZE, 3, partial=0.0, rng=5)
+    images, truth, _ = render_charuco_views(board, K, d, SIZE, poses, rng=6)
+    folder = tmp_path / "imgs"
+    folder.mkdir()
+    for j, img in enumerate(images):
+        cv2.imwrite(str(folder / f"view{j}.png"), img)
+    opts = ["--charuco", "--board", "11x8", "--spacing", "20", "--marker", "15", "--dictionary", "DICT_5X5_100",
+            "--no-progress", "--workers", "1"]
+    wrong = [] if rendered_legacy else ["--legacy"]
+    right = ["--legacy"] if rendered_legacy else []
+    out = tmp_path / "obs.json"
+    assert main(["detect", str(folder), *opts, *wrong, "--output", str(out)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()[-1]
+    assert "layout" in err and ("give --legacy" if rendered_legacy else "leave out --legacy") in err, err
+    assert not out.exists()
+    assert main(["detect", str(folder), *opts, *right, "--output", str(out)]) == 0
+    obs = load_observations(out)
+    for v, q in zip(obs.views, truth):
+        assert np.max(np.hypot(*(v.corners[v.valid] - q[v.valid]).T)) < 0.3

@@ -134,8 +134,8 @@ def detect_from_args(args, *, with_failures=False):
         raise InputError(str(e)) from None
     except InputError as e:
         seen = getattr(e, "board_seen", None)
-        if seen is None:
-            raise
+        if seen is None:  # (the ChArUco layout's option named as the flag)
+            raise InputError(cli_option_names(str(e), ("legacy",))) from None
         raise InputError(f"the board seen has {seen[0]}x{seen[1]} inner corners, --board says {cols}x{rows} "
                          f"(in {len(e.images)} of {e.n_images} images, e.g. {e.example}): "
                          f"give --board {seen[0]}x{seen[1]}") from None
@@ -156,8 +156,9 @@ def charuco_from_args(args):
     from ..board import CharucoBoard
     charuco = getattr(args, "charuco", False)
     if not charuco:
-        if getattr(args, "marker", None) is not None or getattr(args, "dictionary", None) is not None:
-            raise InputError("--marker and --dictionary go with --charuco")
+        if getattr(args, "marker", None) is not None or getattr(args, "dictionary", None) is not None \
+                or getattr(args, "legacy", False):
+            raise InputError("--marker, --dictionary and --legacy go with --charuco")
         return None
     if not args.board:
         raise InputError("give --board COLSxROWS (squares of the ChArUco board, e.g. 12x9) with --charuco")
@@ -170,7 +171,7 @@ def charuco_from_args(args):
         raise InputError("--charuco needs --marker (marker size, unit of --spacing) and --dictionary "
                          "(an OpenCV name, e.g. DICT_5X5_100)")
     return CharucoBoard(cols=cols, rows=rows, spacing=args.spacing, marker=args.marker, dictionary=args.dictionary,
-                        unit=args.unit)
+                        unit=args.unit, legacy=bool(getattr(args, "legacy", False)))
 
 
 def add_detect_options(p, *, images_required):
@@ -186,6 +187,9 @@ def add_detect_options(p, *, images_required):
                         "by ChArUco id, null where not seen")
     g.add_argument("--marker", type=float, metavar="SIZE", help="with --charuco: marker size (unit of --spacing)")
     g.add_argument("--dictionary", metavar="NAME", help="with --charuco: OpenCV's ArUco dictionary, e.g. DICT_5X5_100")
+    g.add_argument("--legacy", action="store_true",
+                   help="with --charuco: the board has OpenCV's legacy layout (before 4.6; calib.io boards); it "
+                        "differs only with an even number of rows, and a wrong layout is refused")
     p.add_argument("--unit", default="square", help="unit of --spacing, e.g. mm (default 'square')")
     p.add_argument("--workers", type=int, default=2, help="parallel processes (default 2)")
     p.add_argument("--overlays", metavar="DIR", help="write an image per view showing the detected corners")

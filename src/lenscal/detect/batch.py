@@ -2,6 +2,7 @@
 found, the reason for every image without a board."""
 from __future__ import annotations
 
+import dataclasses
 import multiprocessing
 import warnings
 from concurrent.futures import ProcessPoolExecutor, as_completed
@@ -108,6 +109,34 @@ def _check_board_size(results, names, cols, rows) -> None:
     raise err
 
 
+LAYOUT_CHECK_IMAGES = 3  # images re-detected with the other ChArUco layout
+
+
+def _check_charuco_layout(charuco: CharucoBoard, found):
+    """Refuse images of a ChArUco board with the other layout (OpenCV's legacy one, before 4.6,
+    or the current one): with an even number of rows the two place the markers one square apart,
+    so every corner would be found at a real corner but with its neighbour's id (the board frame
+    shifted by one square) and one column lost. The first :data:`LAYOUT_CHECK_IMAGES` images with
+    a board (``found``: (path, name, result)) are detected with the other layout too; when it finds
+    more corners, InputError naming the option."""
+    if charuco.rows % 2:
+        return  # odd rows: the two layouts are the same board
+    other = dataclasses.replace(charuco, legacy=not charuco.legacy)
+    mine = theirs = 0
+    for path, _, res in found[:LAYOUT_CHECK_IMAGES]:
+        img = to_gray(read_raw(path), "float", f"image '{path}'")
+        mine += int(np.all(np.isfinite(res.corners), 1).sum())
+        r = detect_charuco(img, other)
+        theirs += int(np.all(np.isfinite(r.corners), 1).sum()) if r.found else 0
+    if theirs > mine:
+        what = "OpenCV's legacy layout (before 4.6, as calib.io's boards)" if other.legacy else \
+            "OpenCV's current layout (4.6 and later)"
+        fix = "give option `legacy`" if other.legacy else "leave out option `legacy`"
+        raise InputError(f"the ChArUco board in the images has {what}: {theirs} corners found with it against {mine} "
+                         f"without in the first {min(len(found), LAYOUT_CHECK_IMAGES)} images (e.g. {found[0][1]}); "
+                         f"with the wrong layout every corner gets its neighbour's id: {fix}")
+
+
 def detect_images(paths, cols: int = None, rows: int = None, *, spacing: float = 1.0, unit: str = "square",
                   workers: int = 2, progress: bool = True, overlay_dir=None, refine: bool = True,
                   detectors=DETECTORS, charuco: CharucoBoard | None = None):
@@ -184,6 +213,9 @@ def detect_images(paths, cols: int = None, rows: int = None, *, spacing: float =
         views.append(View(name, res.corners))
     if charuco is None:  # a ChArUco corner is known by its id: no other part of the board to take
         _check_board_size(results, names, cols, rows)
+    elif views:
+        _check_charuco_layout(charuco, [(f, n, r[1]) for f, n, r in zip(files, names, results)
+                                        if r[1] is not None and r[1].found])
     if len(sizes) > 1:
         desc = "; ".join(f"{w}x{h} ({len(v)} image{'s' if len(v) > 1 else ''}, e.g. {v[0]})"
                          for (w, h), v in sorted(sizes.items(), key=lambda kv: -len(kv[1])))
