@@ -68,6 +68,9 @@ def test_bad_options(config, match):
         make_model("spline", centre=(320, 240), scale=400, **kw)
 
 
+from lenscal.methods.residual import GATE_SAFETY  # noqa: E402
+
+
 def test_recovers_a_residual_field_the_polynomial_cannot_fit():
     truth = bumped_lens()
     sim = simulate("hard", 0.1, rng=0, n_train=10, n_test=0, distortion=truth, board=BOARD)
@@ -77,6 +80,10 @@ def test_recovers_a_residual_field_the_polynomial_cannot_fit():
     assert spl.distortion.name == "spline" and spl.diagnostics["model_selection"]["family"] == "spline"
     row = [r for r in spl.diagnostics["model_selection"]["candidates"] if r["family"] == "spline"][0]
     assert row["chosen"] and row["one_to_one"] and row["heldout_rms_px"] < row["base_heldout_rms_px"]
+    # the cheap training gain that gates the trial, against the held-out gain: within the gate's
+    # safety factor (here 2.6 % vs 3.5 %: the held-out gain can exceed it, by 1.33x at most measured)
+    held_gain = 1 - row["heldout_rms_px"] / row["base_heldout_rms_px"]
+    assert held_gain > 0.02 and row["training_gain"] > held_gain / GATE_SAFETY
     e_poly = field_errors(poly, sim.truth_dict(), train=sim.train)
     e_spl = field_errors(spl, sim.truth_dict(), train=sim.train)
     assert e_spl["train_region"]["rms_px"] < 0.5 * e_poly["train_region"]["rms_px"]  # 0.030 vs 0.090 px
@@ -89,8 +96,11 @@ def test_not_chosen_on_the_paper_lens_and_round_trips():
     sel = c.diagnostics["model_selection"]
     assert sel["family"] == "polynomial" and c.distortion.name == "polynomial"
     row = [r for r in sel["candidates"] if r["family"] == "spline"][0]
-    assert not row["chosen"] and not row["kept_by_auto"] and row["heldout_rms_px"] is not None
-    assert not row["fitted"]  # its closed-form start already scores no better: not fitted in full
+    assert not row["chosen"] and not row["kept_by_auto"] and not row["fitted"]
+    # fitted to the ideal corners with the poses fixed it gains almost nothing: not scored further
+    assert row["training_gain"] < 0.005 and row["heldout_rms_px"] is None and "not tried further" in row["note"]
+    forced_scores = lenscal.calibrate(sim.train, residual="auto")  # the same gate with residual="auto"
+    assert forced_scores.distortion.name == "polynomial"
     assert sum(r["chosen"] for r in sel["candidates"]) == 1
     # forced: the field is kept whatever the held-out error; the file round trips exactly
     f = lenscal.calibrate(sim.train, residual="spline", residual_cells=(6, 4))

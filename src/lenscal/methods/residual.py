@@ -75,6 +75,27 @@ def _field_start(obs, rf, cells, smooth):
     return fit_closed_form(q, ideal, m)
 
 
+# the trial stops when the cheap training gain is below MIN_FIELD_GAIN / GATE_SAFETY (0.5 %):
+# the held-out gain was below the training gain on the paper's simulation (0.1 % vs 0.0 %) and on
+# every real data set (1.1-18 % vs -0.2-7.5 %), and at most 1.33x above it (a simulated lens with
+# bumps: 2.6 % vs 3.5 %)
+GATE_SAFETY = 4.0
+
+
+def _training_gain(obs, rf, cells):
+    """The field's largest training gain, cheaply: the fraction by which the least smooth field of
+    :data:`SMOOTH_LADDER`, fitted in closed form to the base fit's pairs (observed corner, ideal
+    corner) with the poses fixed, lowers their RMS in the ideal image (see :data:`GATE_SAFETY`)."""
+    q, ideal = _ideal_corners(obs, rf.K, rf.rvecs, rf.tvecs)
+    m = _field_start(obs, rf, cells, min(SMOOTH_LADDER))
+    base = rf.model.base_model if isinstance(rf.model, SplineModel) else rf.model
+    e_base = float(np.sum((base.undistort(q) - ideal) ** 2))
+    e_field = float(np.sum((m.undistort(q) - ideal) ** 2))
+    if not (np.isfinite(e_base) and np.isfinite(e_field)) or e_base <= 0:
+        return 0.0
+    return float(1 - np.sqrt(e_field / e_base))
+
+
 def fit_residual_field(obs, rf, *, cells=None, smooth=DEFAULT_SMOOTH, **refine_options):
     """The base fit ``rf`` (FullRefinement of an undistort-direction model) plus a residual field:
     the closed-form start then the full refinement (see the module docstring). Returns the
@@ -191,6 +212,18 @@ def try_residual_field(obs, rf, *, cells=None, force=False, **refine_options):
     smooth = DEFAULT_SMOOTH
     base_held = None
     pre_ok = False
+    if not force:
+        try:
+            gain = _training_gain(obs, rf, cells)
+        except (EstimationError, np.linalg.LinAlgError) as e:
+            row["note"] = f"its fit failed: {e}"
+            return rf, row
+        row["training_gain"] = gain
+        if gain < MIN_FIELD_GAIN / GATE_SAFETY:
+            row["note"] = (f"not tried further: fitted to the base fit's ideal corners (poses fixed, the least smooth "
+                           f"field) it lowers their RMS by {gain:.2%}, too little for the {MIN_FIELD_GAIN:.0%} held-out "
+                           f"gain it needs")
+            return rf, row
     try:
         start = FullRefinement(_field_start(obs, rf, cells, smooth), rf.K, rf.rvecs, rf.tvecs, rf.diagnostics)
         if with_cv:
