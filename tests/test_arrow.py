@@ -81,3 +81,14 @@ def test_refinement_by_blocks_equals_the_dense_one(monkeypatch):
                                    rtol=1e-6)
     np.testing.assert_allclose(by_blocks.diagnostics["field_uncertainty"]["rms_px"],
                                dense.diagnostics["field_uncertainty"]["rms_px"], rtol=1e-6)
+
+
+def test_inverse_columns_of_a_dense_arrow():
+    """arrow_inverse_columns of a dense arrow-shaped matrix: by the blocks from ``min_size``
+    unknowns, densely below, and densely when ``ng`` does not split it into blocks."""
+    _, A, _ = _arrow(ng=5, V=40)
+    Ai = np.linalg.inv(A)
+    for min_size in (0, 10_000):
+        np.testing.assert_allclose(arrow_inverse_columns(A, 5, 6, min_size=min_size), Ai[:, :5], rtol=1e-9,
+                                   atol=1e-12 * np.abs(Ai[:, :5]).max())
+    np.testing.assert_allclose(arrow_inverse_columns(A, 6, 6, min_size=0), Ai[:, :6], rtol=1e-9, atol=1e-12)

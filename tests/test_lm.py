@@ -497,26 +497,6 @@ def test_shrink_on_reject_spends_fewer_evaluations():
     assert rejected and len(rejected) < len([t for t in runs[False][1] if not t[2] < t[1]])
 
 
-def test_arrow_inverse_columns_match_the_dense_inverse():
-    """The first ng columns of A^-1 from the Schur complement (an arrow: 5 global unknowns, 40
-    blocks of 6) equal the dense inverse's; below min_size (or not an arrow) the dense solve."""
-    from lenscal.estimation.lm import arrow_inverse_columns
-    rng = np.random.default_rng(0)
-    ng, block, V = 5, 6, 40
-    N = ng + block * V
-    J = np.zeros((V * 20, N))
-    J[:, :ng] = rng.normal(size=(V * 20, ng))
-    for j in range(V):
-        J[20 * j:20 * (j + 1), ng + block * j: ng + block * (j + 1)] = rng.normal(size=(20, block))
-    A = J.T @ J
-    ref = np.linalg.inv(A)[:, :ng]
-    for min_size in (0, 10_000):
-        np.testing.assert_allclose(arrow_inverse_columns(A, ng, block, min_size=min_size), ref, rtol=1e-9,
-                                   atol=1e-12 * np.abs(ref).max())
-    np.testing.assert_allclose(arrow_inverse_columns(A, ng + 1, block, min_size=0), np.linalg.inv(A)[:, :ng + 1],
-                               rtol=1e-9, atol=1e-12)
-
-
 def test_damped_solve_leaves_the_normal_matrix_as_it_was():
     from lenscal.estimation.lm import _damped_solve, solve_normal
     rng = np.random.default_rng(1)

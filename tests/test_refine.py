@@ -135,26 +135,32 @@ def test_first_order_and_exact_refinements_agree():
     np.testing.assert_allclose(first.model.centre, exact.model.centre, atol=0.1)
 
 
-@pytest.mark.parametrize("missing", [False, True])
-def test_block_gradients_are_each_views_score(missing):
-    """Row j of ``block_gradients`` is J^T W r over view j's residuals alone (the clustered
-    covariance's scores), for the padded Jacobian and the exact path's BlockJacobian."""
+def _both_jacobians(missing, seed):
+    """The padded Jacobian of :func:`_problem` with two dense extra rows, its dense form, the same
+    as the exact path's BlockJacobian, the compact residual and the residual starts per view."""
     from lenscal.estimation.lm import BlockJacobian
     q_views, p3, m, K, rv, tv = _problem(missing)
     masks = [np.all(np.isfinite(q), 1) for q in q_views]
     prob = _PaddedProblem(q_views, p3, masks, m.centre)
     P = len(m.theta)
     tr, st, r = _residual(prob, K, m, rv, tv)
-    rng = np.random.default_rng(2)
+    rng = np.random.default_rng(seed)
     extra = rng.normal(size=(2, 4 + P + 18))
     Jp = prob.jacobian(K, rv, m, np.eye(P), tr, st, extra)
     Jd = Jp.toarray()
-    rr = np.concatenate([r, rng.normal(size=2)])
-    counts = [int(ok.sum()) for ok in masks]
-    starts = 2 * np.concatenate([[0], np.cumsum(counts)])
+    starts = 2 * np.concatenate([[0], np.cumsum([int(ok.sum()) for ok in masks])])
     ng = 4 + P
     Jb = BlockJacobian(Jd[:starts[-1], :ng], np.concatenate(
         [Jd[starts[j]:starts[j + 1], ng + 6 * j: ng + 6 * j + 6] for j in range(3)]), starts, extra)
+    return Jp, Jd, Jb, r, starts, rng
+
+
+@pytest.mark.parametrize("missing", [False, True])
+def test_block_gradients_are_each_views_score(missing):
+    """Row j of ``block_gradients`` is J^T W r over view j's residuals alone (the clustered
+    covariance's scores), for the padded Jacobian and the exact path's BlockJacobian."""
+    Jp, Jd, Jb, r, starts, rng = _both_jacobians(missing, 2)
+    rr = np.concatenate([r, rng.normal(size=2)])
     for w in (None, rng.uniform(0.1, 1.0, len(rr))):
         ww = np.ones(len(rr)) if w is None else w
         ref = np.stack([(Jd[starts[j]:starts[j + 1]].T * ww[starts[j]:starts[j + 1]]) @ rr[starts[j]:starts[j + 1]]
@@ -167,22 +173,8 @@ def test_block_gradients_are_each_views_score(missing):
 def test_sandwich_is_x_normal_x(missing):
     """``sandwich(X, w)`` = X^T J^T W J X without the N x N matrix, both Jacobian types, and in
     chunks of views (a chunk of one view here)."""
-    from lenscal.estimation.lm import BlockJacobian
     import lenscal.methods.refine as refine_module
-    q_views, p3, m, K, rv, tv = _problem(missing)
-    masks = [np.all(np.isfinite(q), 1) for q in q_views]
-    prob = _PaddedProblem(q_views, p3, masks, m.centre)
-    P = len(m.theta)
-    tr, st, r = _residual(prob, K, m, rv, tv)
-    rng = np.random.default_rng(3)
-    extra = rng.normal(size=(2, 4 + P + 18))
-    Jp = prob.jacobian(K, rv, m, np.eye(P), tr, st, extra)
-    Jd = Jp.toarray()
-    counts = [int(ok.sum()) for ok in masks]
-    starts = 2 * np.concatenate([[0], np.cumsum(counts)])
-    ng = 4 + P
-    Jb = BlockJacobian(Jd[:starts[-1], :ng], np.concatenate(
-        [Jd[starts[j]:starts[j + 1], ng + 6 * j: ng + 6 * j + 6] for j in range(3)]), starts, extra)
+    Jp, Jd, Jb, r, starts, rng = _both_jacobians(missing, 3)
     X = rng.normal(size=(Jd.shape[1], 5))
     for w in (None, rng.uniform(0.1, 1.0, len(Jd))):
         ww = np.ones(len(Jd)) if w is None else w
