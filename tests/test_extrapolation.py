@@ -49,8 +49,8 @@ def test_the_lens_own_model_extrapolates_better(division):
         rv = np.array([c.poses[n]["rvec"] for n in names])
         tv = np.array([c.poses[n]["tvec"] for n in names])
         fits.append(refine(obs, c.distortion, c.camera_matrix, rv, tv, **ro))
-    e_own, e_poly = outer_energies(obs, fits, ro)
-    n = split_inner_outer(obs)[1].sum()
+    (e_own, e_poly), n = outer_energies(obs, fits, ro)
+    assert n == split_inner_outer(obs)[1].sum()
     rms_own, rms_poly = np.sqrt(e_own.sum() / n), np.sqrt(e_poly.sum() / n)
     assert rms_own < 0.3  # about the corners' noise (0.1 px growing to 0.2 px with the tilt)
     assert rms_poly > 1.25 * rms_own

@@ -50,8 +50,9 @@ def split_inner_outer(obs: Observations, quantile: float = INNER_QUANTILE):
 def outer_energies(obs: Observations, refinements, refine_options, quantile: float = INNER_QUANTILE):
     """Each refinement's (FullRefinement of ``obs``) extrapolation score: refitted on the inner
     corners (started from its own fit), the outer corners' squared reprojection errors summed per
-    view, px^2 — a list of (V',) arrays (None for a model whose inner refit fails), over the same
-    views for every model; None when fewer than :data:`MIN_OUTER_VIEWS` views have outer corners."""
+    view, px^2. Returns ``(scores, n_outer)``: a list of (V',) arrays (None for a model whose
+    inner refit fails), over the same views for every model, and the number of outer corners;
+    None when fewer than :data:`MIN_OUTER_VIEWS` views have outer corners."""
     inner_obs, outer, keep = split_inner_outer(obs, quantile)
     has_outer = outer.any(1)
     if has_outer.sum() < MIN_OUTER_VIEWS:
@@ -73,4 +74,4 @@ def outer_energies(obs: Observations, refinements, refine_options, quantile: flo
             out.append(np.bincount(v_idx, weights=e, minlength=len(keep))[has_outer])
         except (EstimationError, np.linalg.LinAlgError):
             out.append(None)
-    return out
+    return out, int(outer.sum())

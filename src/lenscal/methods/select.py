@@ -57,7 +57,7 @@ from ..errors import EstimationError
 from ..models import make_model
 from ..models.one_to_one import OneToOne, check_one_to_one
 from .common import fit_full, model_template, refine
-from .extrapolation import INNER_QUANTILE, outer_energies, split_inner_outer
+from .extrapolation import INNER_QUANTILE, outer_energies
 from .fit import _valley_parameterisation, fit_closed_form
 from .refine import ViewBlocks, view_blocks
 
@@ -620,9 +620,10 @@ def _extrapolation_tie_break(obs, pick, members, n_obs, refine_options, observed
         tied[-1] = pick
     if len(tied) < 2:
         return pick, 0
-    energies = outer_energies(obs, [c.fitted for c in tied], refine_options)
-    if energies is None:
+    test = outer_energies(obs, [c.fitted for c in tied], refine_options)
+    if test is None:
         return pick, 0
+    energies, n_outer = test
     scored = []
     for c, e in zip(tied, energies):
         if e is not None:
@@ -630,8 +631,6 @@ def _extrapolation_tie_break(obs, pick, members, n_obs, refine_options, observed
             scored.append(c)
     if len(scored) < 2:
         return pick, 0
-    inner_obs, outer, _ = split_inner_outer(obs)
-    n_outer = int(outer.sum())
     cur = scored[0]  # the simplest, replaced by one that predicts the outer corners better by the margin
     for c in scored[1:]:
         d = c.outer_sse - cur.outer_sse
@@ -639,6 +638,7 @@ def _extrapolation_tie_break(obs, pick, members, n_obs, refine_options, observed
             cur = c
     if cur is not pick and not _admissible(cur, obs, observed, dense=True):
         cur = pick
+
     def rms(c):
         return f"{np.sqrt(c.outer_sse.sum() / n_outer):.4f} px" if c.outer_sse is not None else "not scored"
     notes.append(f"{len(scored)} wide-angle models predict held-out views within the margin: refitted on the "
