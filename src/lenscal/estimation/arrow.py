@@ -92,14 +92,23 @@ class ArrowNormal:
         """``D_j^-1 [C_j^T | rhs_j]`` per block (V, b, ng + k); LinAlgError when a block is singular."""
         return np.linalg.solve(self.D, np.concatenate([self.C.transpose(0, 2, 1), rhs_blocks], axis=2))
 
+    def _reduced(self, pseudo=False):
+        """``(Y, S)``: ``Y_j = D_j^-1 C_j^T`` (V, b, ng) and the Schur complement ``S = G - sum_j
+        C_j Y_j`` (ng, ng); a singular block raises LinAlgError, or is pseudo-inverted with
+        ``pseudo``."""
+        Ct = self.C.transpose(0, 2, 1)
+        try:
+            Y = np.linalg.solve(self.D, Ct)
+        except np.linalg.LinAlgError:
+            if not pseudo:
+                raise
+            Y = np.linalg.pinv(self.D) @ Ct
+        return Y, self.G - np.einsum("vgk,vkh->gh", self.C, Y)
+
     def schur(self) -> np.ndarray:
         """``S = G - sum_j C_j D_j^-1 C_j^T`` (ng, ng): the blocks' unknowns eliminated (a singular
         block by its pseudo-inverse)."""
-        try:
-            Y = np.linalg.solve(self.D, self.C.transpose(0, 2, 1))
-        except np.linalg.LinAlgError:
-            Y = np.linalg.pinv(self.D) @ self.C.transpose(0, 2, 1)
-        return self.G - np.einsum("vgk,vkh->gh", self.C, Y)
+        return self._reduced(pseudo=True)[1]
 
     def solve(self, b):
         """``A x = b`` through the Schur complement (Cholesky); None when singular."""
@@ -120,8 +129,8 @@ class ArrowNormal:
         """The first ``ng`` columns of ``A^-1`` (n, ng): ``[S^-1; -D^-1 C^T S^-1]``; None when
         singular."""
         try:
-            Y = np.linalg.solve(self.D, self.C.transpose(0, 2, 1))  # (V, b, ng)
-            Si = np.linalg.inv(self.G - np.einsum("vgk,vkh->gh", self.C, Y))
+            Y, S = self._reduced()
+            Si = np.linalg.inv(S)
         except np.linalg.LinAlgError:
             return None
         X = np.concatenate([Si, -(Y @ Si).reshape(self.V * self.block, self.ng)])

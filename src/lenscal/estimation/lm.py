@@ -41,7 +41,7 @@ from ..errors import InputError
 
 __all__ = ["LMResult", "levenberg_marquardt", "batched_levenberg_marquardt", "LOSSES", "robust_loss",
            "solve_normal", "solve_arrow", "arrow_inverse_columns", "BlockJacobian", "add_dense_rows",
-           "dense_rows_sandwich"]
+           "dense_rows_sandwich", "block_scores"]
 
 LOSSES = ("linear", "huber", "cauchy")
 
@@ -143,16 +143,13 @@ class BlockJacobian:
         excluded), ``w`` per-residual weights or None: each block's score, for a clustered
         covariance."""
         M = self.G.shape[0]
-        ng, nb, V = self.G.shape[1], self.L.shape[1], len(self.starts) - 1
+        V = len(self.starts) - 1
         rw = r[:M] if w is None else r[:M] * w[:M]
         starts = np.asarray(self.starts)
         nonempty = starts[1:] > starts[:-1]  # (reduceat would give an empty block its next row)
         at = starts[:-1][nonempty]
-        out = np.zeros((V, ng + nb * V))
-        out[nonempty, :ng] = np.add.reduceat(self.G * rw[:, None], at, axis=0)
-        views = np.flatnonzero(nonempty)[:, None]
-        out[views, ng + nb * views + np.arange(nb)] = np.add.reduceat(self.L * rw[:, None], at, axis=0)
-        return out
+        return block_scores(np.add.reduceat(self.G * rw[:, None], at, axis=0),
+                            np.add.reduceat(self.L * rw[:, None], at, axis=0), np.flatnonzero(nonempty), V)
 
     def toarray(self) -> np.ndarray:
         """The dense Jacobian (for tests and small problems)."""
@@ -163,6 +160,18 @@ class BlockJacobian:
             sl = slice(self.starts[j], self.starts[j + 1])
             J[sl, ng + nb * j: ng + nb * (j + 1)] = self.L[sl]
         return J if self.extra is None else np.vstack([J, self.extra])
+
+
+def block_scores(glob, own, blocks, V=None):
+    """Per-block score vectors as rows (V, ng + nb V): block ``blocks[i]``'s ``glob[i]`` (ng,) on
+    the global unknowns and ``own[i]`` (nb,) on its own; blocks not listed are zero."""
+    blocks = np.asarray(blocks)
+    V = len(blocks) if V is None else V
+    ng, nb = glob.shape[1], own.shape[1]
+    out = np.zeros((V, ng + nb * V))
+    out[blocks, :ng] = glob
+    out[blocks[:, None], ng + nb * blocks[:, None] + np.arange(nb)] = own
+    return out
 
 
 def dense_rows_sandwich(E, X, w):

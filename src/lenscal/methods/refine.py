@@ -18,7 +18,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..estimation.lm import (BlockJacobian, add_dense_rows, arrow_inverse_columns, dense_rows_sandwich,
+from ..estimation.lm import (BlockJacobian, add_dense_rows, arrow_inverse_columns, block_scores, dense_rows_sandwich,
                              levenberg_marquardt, robust_loss)
 from ..estimation.arrow import ArrowNormal
 from ..estimation.pinhole import project_views, rodrigues, rotation_left_jacobian
@@ -196,19 +196,14 @@ class _PaddedJacobian:
         B, b = self._view_products(w)  # (V, ng + 6, ng + 6): [[G G', G L'], [L G', L L']] per view
         N = ng + 6 * V
         g = np.concatenate([b[:, :ng].sum(0), b[:, ng:].ravel()])
+        arrow = ArrowNormal(B[:, :ng, :ng].sum(0), B[:, :ng, ng:], B[:, ng:, ng:])
         if N >= ARROW_MIN_UNKNOWNS:  # by its blocks: memory of the views, not of their square
-            A = ArrowNormal(B[:, :ng, :ng].sum(0), B[:, :ng, ng:], B[:, ng:, ng:])
             try:
-                A.add_rows(self.extra, g, r[M:], None if w is None else w[M:])
-                return A, g
+                arrow.add_rows(self.extra, g, r[M:], None if w is None else w[M:])
+                return arrow, g
             except ValueError:  # rows that couple the views: dense after all
                 pass
-        A = np.zeros((N, N))
-        A[:ng, :ng] = B[:, :ng, :ng].sum(0)
-        A[:ng, ng:] = B[:, :ng, ng:].transpose(1, 0, 2).reshape(ng, 6 * V)
-        A[ng:, :ng] = A[:ng, ng:].T
-        at = ng + 6 * np.arange(V)[:, None] + np.arange(6)  # (V, 6): each view's pose unknowns
-        A[at[:, :, None], at[:, None, :]] = B[:, ng:, ng:]  # the block diagonal, without a (6V)^2 temporary
+        A = arrow.toarray()
         add_dense_rows(A, g, self.extra, r[M:], None if w is None else w[M:])
         return A, g
 
@@ -259,11 +254,7 @@ class _PaddedJacobian:
         if w is not None:
             rp = rp * self._padded_weights(w)
         b = (H @ rp[:, :, None])[..., 0]  # (V, ng + 6)
-        out = np.zeros((V, ng + 6 * V))
-        out[:, :ng] = b[:, :ng]
-        views = np.arange(V)[:, None]
-        out[views, ng + 6 * views + np.arange(6)] = b[:, ng:]
-        return out
+        return block_scores(b[:, :ng], b[:, ng:], np.arange(V))
 
     def toarray(self) -> np.ndarray:
         """The dense Jacobian in the LM's (compact) residual order."""

@@ -62,8 +62,9 @@ def _ideal_corners(obs, K, rvecs, tvecs):
     return q, ideal
 
 
-def _field_start(obs, rf, cells, smooth):
-    """The field's closed-form start on top of the fit ``rf`` (a :class:`SplineModel`)."""
+def _field_start(obs, rf, cells, smooth, pairs=None):
+    """The field's closed-form start on top of the fit ``rf`` (a :class:`SplineModel`); ``pairs``:
+    :func:`_ideal_corners` of ``rf`` when already computed."""
     base = rf.model
     if isinstance(base, SplineModel):
         base = base.base_model
@@ -71,7 +72,7 @@ def _field_start(obs, rf, cells, smooth):
         raise EstimationError(f"a residual field needs an undistort-direction base model, not {base.name}")
     cells = default_cells(obs.image_size) if cells is None else cells
     m = SplineModel.on(base, obs.image_size, cells=cells, smooth=smooth)
-    q, ideal = _ideal_corners(obs, rf.K, rf.rvecs, rf.tvecs)
+    q, ideal = _ideal_corners(obs, rf.K, rf.rvecs, rf.tvecs) if pairs is None else pairs
     return fit_closed_form(q, ideal, m)
 
 
@@ -82,12 +83,12 @@ def _field_start(obs, rf, cells, smooth):
 GATE_SAFETY = 4.0
 
 
-def _training_gain(obs, rf, cells):
+def _training_gain(obs, rf, cells, pairs):
     """The field's largest training gain, cheaply: the fraction by which the least smooth field of
     :data:`SMOOTH_LADDER`, fitted in closed form to the base fit's pairs (observed corner, ideal
     corner) with the poses fixed, lowers their RMS in the ideal image (see :data:`GATE_SAFETY`)."""
-    q, ideal = _ideal_corners(obs, rf.K, rf.rvecs, rf.tvecs)
-    m = _field_start(obs, rf, cells, min(SMOOTH_LADDER))
+    q, ideal = pairs
+    m = _field_start(obs, rf, cells, min(SMOOTH_LADDER), pairs)
     base = rf.model.base_model if isinstance(rf.model, SplineModel) else rf.model
     e_base = float(np.sum((base.undistort(q) - ideal) ** 2))
     e_field = float(np.sum((m.undistort(q) - ideal) ** 2))
@@ -212,9 +213,10 @@ def try_residual_field(obs, rf, *, cells=None, force=False, **refine_options):
     smooth = DEFAULT_SMOOTH
     base_held = None
     pre_ok = False
+    pairs = _ideal_corners(obs, rf.K, rf.rvecs, rf.tvecs)  # the closed forms' (observed, ideal) corners
     if not force:
         try:
-            gain = _training_gain(obs, rf, cells)
+            gain = _training_gain(obs, rf, cells, pairs)
         except (EstimationError, np.linalg.LinAlgError) as e:
             row["note"] = f"its fit failed: {e}"
             return rf, row
@@ -225,7 +227,8 @@ def try_residual_field(obs, rf, *, cells=None, force=False, **refine_options):
                            f"gain it needs")
             return rf, row
     try:
-        start = FullRefinement(_field_start(obs, rf, cells, smooth), rf.K, rf.rvecs, rf.tvecs, rf.diagnostics)
+        start = FullRefinement(_field_start(obs, rf, cells, smooth, pairs), rf.K, rf.rvecs, rf.tvecs,
+                               rf.diagnostics)
         if with_cv:
             scores = heldout_field(obs, start)
             smooth = min(scores, key=lambda s: scores[s][0].sum())
