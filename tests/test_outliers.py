@@ -54,6 +54,19 @@ def test_outliers_found_and_named(sim):
     assert field_errors(kept, sim)["image"]["rms_px"] > 1.5 * e_bad
 
 
+def test_far_outliers_found_whatever_their_distance(sim):
+    """Residuals are solved from the observed corner first (Newton's start): a corner moved
+    hundreds of pixels (to the image border) is still found."""
+    bad, moved = corrupt(sim.train, 0.005, 300.0, 8)
+    w, h = bad.image_size
+    bad = Observations(bad.image_size, bad.board,
+                       [View(v.name, np.clip(v.corners, 0, [w - 1, h - 1])) for v in bad.views])
+    calib = lenscal.calibrate(bad)
+    flagged = {(o["view"], o["corner"]): o["residual_px"] for o in calib.diagnostics["outliers"]}
+    assert moved and moved <= set(flagged)
+    assert min(flagged[k] for k in moved) > 50
+
+
 def test_clean_data_loses_next_to_nothing(sim):
     calib = lenscal.calibrate(sim.train)
     n = sum(v.count for v in sim.train.views)

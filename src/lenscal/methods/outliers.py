@@ -34,7 +34,13 @@ def residuals(obs: Observations, model, K, rvecs, tvecs) -> np.ndarray:
     q_ideal, _, _ = project_views(np.tile(p3, (V, 1)), np.arange(V + 1) * N, np.asarray(K, float),
                                   np.asarray(rvecs, float), np.asarray(tvecs, float), jacobian=False)
     q = obs.corners().reshape(-1, 2)
-    d = model.distort(q_ideal) - q
+    # Newton from the observed corner (a fraction of a pixel from the answer for an inlier), then
+    # from the ideal point where that did not converge (a gross outlier far off, a missing corner)
+    q_d = model.distort(q_ideal, q0=q)
+    again = ~np.all(np.isfinite(q_d), 1) & np.all(np.isfinite(q_ideal), 1)
+    if again.any():
+        q_d[again] = model.distort(q_ideal[again])
+    d = q_d - q
     return np.hypot(d[:, 0], d[:, 1]).reshape(V, N)
 
 

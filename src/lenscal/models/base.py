@@ -47,6 +47,11 @@ def _orientation_preserving(J):
     return (det > 0) & (J[:, 0, 0] + J[:, 1, 1] > 0)
 
 
+def _finite_rows(a):
+    """Mask of the rows of ``a`` (N, 2) with both entries finite."""
+    return np.isfinite(a[:, 0]) & np.isfinite(a[:, 1])
+
+
 def invert(forward, target, q0=None, *, tol=1e-10, max_iter=60) -> InverseResult:
     """Solve ``forward(q) = target`` per point by damped Newton.
 
@@ -61,52 +66,64 @@ def invert(forward, target, q0=None, *, tol=1e-10, max_iter=60) -> InverseResult
     """
     t = np.asarray(target, dtype=float)
     q = t.copy() if q0 is None else np.array(q0, dtype=float)
-    start_ok = np.all(np.isfinite(q), axis=1)
+    start_ok = _finite_rows(q)
     q[~start_ok] = t[~start_ok]
     conv = np.zeros(len(t), bool)
-    idx = np.flatnonzero(np.all(np.isfinite(t), axis=1) & np.all(np.isfinite(q), axis=1))
+    idx = np.flatnonzero(_finite_rows(t) & _finite_rows(q))
     it = 0
+    # the active points' own arrays (indices into ``t``, iterate, target, residual, its norm,
+    # Jacobian), compacted as points converge or are given up; ``q`` is written on convergence
+    qa, ta = q.take(idx, axis=0), t.take(idx, axis=0)
     if idx.size:
-        f, J = forward(q[idx])
-        r = f - t[idx]
+        f, J = forward(qa)
+        r = f - ta
         err = np.hypot(r[:, 0], r[:, 1])
         while idx.size:
             # converged: the residual below tol, relaxed where forward stretches by more than 10x
             # (near a fisheye's 90 degrees dF/dq reaches 1e5: there the residual cannot reach tol in
             # floating point, while the point itself is within tol / 10 of the root)
-            stretch = np.max(np.abs(J).reshape(len(J), 4), axis=1)
+            a, b, c, d = J[:, 0, 0], J[:, 0, 1], J[:, 1, 0], J[:, 1, 1]
+            stretch = np.maximum(np.maximum(np.abs(a), np.abs(b)), np.maximum(np.abs(c), np.abs(d)))
             done = err < tol * np.maximum(1.0, stretch / 10)
             if done.any():
                 # a root where forward is not orientation-preserving lies beyond a fold: not a solution
                 conv[idx[done & _orientation_preserving(J)]] = True
-                keep = ~done
-                idx, r, err, J = idx[keep], r[keep], err[keep], J[keep]
+                di = np.flatnonzero(done)
+                q[idx.take(di)] = qa.take(di, axis=0)
+                keep = np.flatnonzero(~done)
+                idx, qa, ta, r, err, J = (x.take(keep, axis=0) for x in (idx, qa, ta, r, err, J))
                 if not idx.size:
                     break
+                a, b, c, d = J[:, 0, 0], J[:, 0, 1], J[:, 1, 0], J[:, 1, 1]
             if it == max_iter:
                 break
             it += 1
-            step = np.matmul(inv2x2(J), r[:, :, None])[:, :, 0]
-            step[~np.all(np.isfinite(step), axis=1)] = 0.0
-            base = q[idx]
-            cand = base - step
+            # the Newton step J^-1 r in closed form (0 where J is singular or not finite)
+            det = a * d - b * c
+            step = np.empty_like(r)
+            step[:, 0] = (d * r[:, 0] - b * r[:, 1]) / det
+            step[:, 1] = (a * r[:, 1] - c * r[:, 0]) / det
+            step[~_finite_rows(step)] = 0.0
+            cand = qa - step
             fc, Jc = forward(cand)
-            rc = fc - t[idx]
+            rc = fc - ta
             ec = np.hypot(rc[:, 0], rc[:, 1])
             worse = ~(ec < err)
             for h in range(1, 16):
                 if not worse.any():
                     break
                 w = np.flatnonzero(worse)
-                cand[w] = base[w] - 0.25 ** h * step[w]
+                cand[w] = qa[w] - 0.25 ** h * step[w]
                 fw, Jw = forward(cand[w])
-                rc[w] = fw - t[idx[w]]
+                rc[w] = fw - ta[w]
                 Jc[w] = Jw
                 ec[w] = np.hypot(rc[w, 0], rc[w, 1])
                 worse[w] = ~(ec[w] < err[w])
-            ok = ~worse  # points that could not decrease are given up (not converged)
-            q[idx[ok]] = cand[ok]
-            idx, r, err, J = idx[ok], rc[ok], ec[ok], Jc[ok]
+            if worse.any():  # points that could not decrease are given up (not converged)
+                ok = np.flatnonzero(~worse)
+                idx, qa, ta, r, err, J = (x.take(ok, axis=0) for x in (idx, cand, ta, rc, ec, Jc))
+            else:
+                qa, r, err, J = cand, rc, ec, Jc
     out = q
     out[~conv] = np.nan
     if conv.any():

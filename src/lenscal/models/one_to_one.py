@@ -19,8 +19,11 @@ v 0-60 px") so that a user can see which part of the image a forced model gets w
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass
+from functools import lru_cache
 
 import numpy as np
+
+from .base import _finite_rows
 
 __all__ = ["OneToOne", "check_one_to_one", "image_region"]
 
@@ -54,13 +57,18 @@ class OneToOne:
         return asdict(self)
 
 
+@lru_cache(maxsize=16)
 def _grid(image_size, n_points):
+    """The grid (U, V (n,), read-only) of about ``n_points`` pixel centres over the image, borders
+    included, and its step px (cached: the selection checks many models on one image)."""
     w, h = image_size
     step = max(1.0, float(np.sqrt(w * h / n_points)))
     u = np.unique(np.append(np.arange(0.0, w - 1, step), w - 1.0))
     v = np.unique(np.append(np.arange(0.0, h - 1, step), h - 1.0))
-    U, V = np.meshgrid(u, v)
-    return U.ravel(), V.ravel(), step
+    U, V = (a.ravel() for a in np.meshgrid(u, v))
+    U.setflags(write=False)
+    V.setflags(write=False)
+    return U, V, step
 
 
 def image_region(u, v, image_size) -> str:
@@ -102,7 +110,7 @@ def check_one_to_one(model, image_size, *, observed=None, tol=1e-6, n_points=GRI
 
 
 def _check(model, image_size, observed, tol, n_points, n_roundtrip) -> OneToOne:
-    U, V, step = _grid(image_size, n_points)
+    U, V, step = _grid(tuple(int(x) for x in image_size), int(n_points))
     q = np.column_stack([U, V])
     w, h = image_size
     k = max(1, int(round(np.sqrt(len(U) / max(n_roundtrip, 1)))))
@@ -123,7 +131,7 @@ def _check(model, image_size, observed, tol, n_points, n_roundtrip) -> OneToOne:
         test = good & probe
         if test.any():
             back = model.distort(ideal[test])  # from the ideal point, as a user's call
-            rt[test] = np.where(np.all(np.isfinite(back), 1), np.hypot(*(back - q[test]).T), np.inf)
+            rt[test] = np.where(_finite_rows(back), np.hypot(*(back - q[test]).T), np.inf)
     else:  # distort-direction models (OpenCV's): the undistortion is the Newton inverse itself
         res = model.undistort_info(q[probe])
         U, V, q = U[probe], V[probe], q[probe]
@@ -147,10 +155,8 @@ def _check(model, image_size, observed, tol, n_points, n_roundtrip) -> OneToOne:
         where = image_region(U[bad_rt], V[bad_rt], image_size)
     if observed is not None:
         o = np.asarray(observed, float).reshape(-1, 2)
-        o = o[np.all(np.isfinite(o), 1)]
         if len(o) and model.closed_form == "undistort":
-            uo = model.forward(o)
-            out = ~np.all(np.isfinite(uo), 1)
+            out = _finite_rows(o) & ~_finite_rows(model.forward(o))  # missing corners (NaN) ignored
             if out.any():
                 reasons.append(f"{int(out.sum())} observed corners lie beyond the model's field of view")
                 where = where or image_region(o[out, 0], o[out, 1], image_size)
