@@ -37,6 +37,19 @@ def test_basis_partition_of_unity_and_linear_reproduction():
     np.testing.assert_allclose((dw * centres).sum(0), 1.0, atol=1e-12)
 
 
+def test_basis_products_equal_the_dense_basis_products():
+    """The closed form's sparse B B^T and rhs^T B^T (one 16 x 16 product per cell) equal the dense
+    basis's, points beyond the image (the basis continued linearly) included."""
+    m = SplineModel.on(truth_model("hard"), SIZE, cells=(5, 4))
+    rng = np.random.default_rng(3)
+    q = rng.uniform([-40, -30], [680, 510], (3000, 2))
+    rhs = rng.normal(size=(3000, 2))
+    BB, Br = m.basis_products(q[:, 0], q[:, 1], rhs)
+    _, _, B = m.field_xy(q[:, 0], q[:, 1], 2, values=False)
+    np.testing.assert_allclose(BB, B @ B.T, rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(Br, rhs.T @ B.T, rtol=1e-12, atol=1e-12)
+
+
 def test_penalty_determines_every_coefficient_and_its_null_space_is_gauge_free():
     m = SplineModel.on(truth_model("hard"), SIZE, cells=(5, 4))
     E = m.penalty_matrix()[:, :-2]

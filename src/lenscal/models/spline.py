@@ -65,7 +65,6 @@ def _difference_rows(nu, nv):
     return np.vstack(rows)
 
 
-CLOSED_FORM_POINTS = 50_000  # the closed form builds the dense basis (m, n) of this many points at a time
 
 
 class SplineModel(XYAssembledModel):
@@ -276,24 +275,44 @@ class SplineModel(XYAssembledModel):
             self._pen = np.vstack(blocks)
         return self._pen
 
+    def basis_products(self, qx, qy, rhs):
+        """``B B^T`` (m, m) and ``rhs^T B^T`` (2, m) of the field's basis ``B`` (m, n) at the pixels
+        ``qx``, ``qy`` (n,), ``rhs`` (n, 2), from the basis's sparsity: each point weighs the
+        4 x 4 functions of its cell, so ``B B^T`` is a sum of one 16 x 16 product per cell."""
+        nx, ny = self.config["cells"]
+        u0, v0, u1, v1 = self.config["domain"]
+        nu, nv = self.shape
+        ku, wu, _ = bspline_weights((np.asarray(qx, float) - u0) / ((u1 - u0) / nx), nx)
+        kv, wv, _ = bspline_weights((np.asarray(qy, float) - v0) / ((v1 - v0) / ny), ny)
+        n = len(ku)
+        four = np.arange(4)
+        local = (four[:, None] * nu + four[None, :]).ravel()           # (16,) offsets in a cell
+        first = kv * nu + ku                                             # (n,) the cell's first basis
+        W = (wv.T[:, :, None] * wu.T[:, None, :]).reshape(n, 16)        # (n, 16) the weights
+        m = nu * nv
+        BB, Br = np.zeros((m, m)), np.zeros((2, m))
+        order = np.argsort(first, kind="stable")
+        W, rhs = W[order], np.asarray(rhs, float)[order]
+        cells, begin = np.unique(first[order], return_index=True)
+        for cell, a, b in zip(cells, begin, np.append(begin[1:], n)):  # a loop over cells, not points
+            Wc = W[a:b]
+            ids = cell + local
+            BB[np.ix_(ids, ids)] += Wc.T @ Wc
+            Br[:, ids] += rhs[a:b].T @ Wc
+        return BB, Br
+
     def closed_form_coeffs(self, x_in, x_out):
         """Penalised linear least squares of the field on normalised pairs (the base and centre
         kept): ``S (x_out - g_base(x_in)) = S F(q_in)`` with :meth:`penalty_rows`, by its normal
-        equations (sparse basis: one (m, m) product)."""
+        equations (from the basis's sparsity: :meth:`basis_products`)."""
         S, c = self.scale, self.centre
         if self.n_base:
             raise NotImplementedError("the closed form fits the field on a fixed base (free_base false)")
         q_in = c + S * np.asarray(x_in, float)
         target = c + S * np.asarray(x_out, float)
         m = self.shape[0] * self.shape[1]
-        BB = np.zeros((m, m))  # the field's basis is shared by both components
-        Br = np.zeros((2, m))
-        for i in range(0, len(q_in), CLOSED_FORM_POINTS):  # the dense basis of a chunk of points at a time
-            q = q_in[i:i + CLOSED_FORM_POINTS]
-            _, _, B = self.field_xy(q[:, 0], q[:, 1], 2, values=False)
-            rhs = (target[i:i + CLOSED_FORM_POINTS] - self.base_model.forward(q)).T  # (2, n) px
-            BB += B @ B.T
-            Br += rhs @ B.T
+        rhs = target - self.base_model.forward(q_in)  # (n, 2) px
+        BB, Br = self.basis_products(q_in[:, 0], q_in[:, 1], rhs)
         A = self.penalty_matrix()[:, :2 * m]
         N = A.T @ A
         g = np.zeros(2 * m)
