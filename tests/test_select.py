@@ -77,6 +77,18 @@ def test_richer_only_when_better_by_a_standard_error():
     assert S._choose([clear, simple], 1000, True) is clear
 
 
+def test_richer_members_fitted_only_when_their_estimate_could_win():
+    """A richer polynomial member is fitted only when its estimate beats the choice by LOOK_SE:
+    on the soft lens (k1 only; seed 2, where radial 3-5 look better "at all" and none wins) the
+    search fits radial 2, 1 and 3 (it fitted six members before), and the choice is radial 1."""
+    sim = simulate("soft", 0.5, rng=2)
+    sel = lenscal.calibrate(sim.train).diagnostics["model_selection"]
+    fitted = [r for r in sel["candidates"] if r["fitted"] and r["family"] == "polynomial"]
+    assert sel["config"]["radial"] == 1
+    assert len(fitted) <= 3
+    assert S.LOOK_SE < S.K_SE
+
+
 def test_few_views_fall_back_to_bic(hard):
     three = hard.train.subset(hard.train.names[:3])
     calib = lenscal.calibrate(three)

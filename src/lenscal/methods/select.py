@@ -76,6 +76,11 @@ MIN_SUPPORT_VIEWS = 4  # a forced model is questioned by leave-one-view-out from
 MAX_STEPS = 8     # refits along a family's ladder
 WIDE_RADIAL = 4    # a polynomial choice of this radial order or more tries the wide families
 K_SE = 1.0         # a richer model must lower the held-out error by this many standard errors
+# a richer polynomial member is fitted only when its second-order estimate is better than the
+# choice by this many standard errors: it is chosen only when its own fit is better by K_SE, and
+# the estimates of the neighbours are within ~0.3 SE of their fits (the paper's soft lens, sigma
+# 0.5, seed 2); an estimate only decides what to fit, never the choice
+LOOK_SE = 0.5
 WIDE_HALF_ANGLE = 45.0  # deg: corners seen this far from the optical axis try the wide families
 # the fisheye family fits a simpler neighbour unless its second-order score is worse by this many
 # standard errors (others: K_SE): about a richer fit that estimate is biased in this nonlinear
@@ -488,6 +493,14 @@ def select_model(obs, *, scale="auto", refine_options=None, families=("polynomia
         scores. It stops when no such neighbour is left, or after ``MAX_STEPS`` fits."""
         def key(cfg):
             return (family, tuple(sorted(cfg.items())))
+        def could_win(c, best):
+            """May fitting the neighbour ``c`` change the choice? A richer polynomial member can
+            only be chosen when its fit is better than ``best`` by the margin: it is fitted when
+            its estimate is better by ``LOOK_SE``. Simpler members and the wide families' (whose
+            estimates are biased: :data:`STEP_DOWN_SE`) always may."""
+            if family != "polynomial" or c.n_coeffs <= best.n_coeffs:
+                return True
+            return _better(c, best, n_obs, with_cv, k_se=LOOK_SE)
         own = {}      # member key -> its Candidate scored at its own fit
         tried = []    # every member fitted in full, admissible or not
         at = {}       # member key -> the scores of every member at that fit
@@ -536,7 +549,7 @@ def select_model(obs, *, scale="auto", refine_options=None, families=("polynomia
             # base members are richer than many lenses need (the polynomial's is the paper's model,
             # which it leaves only for a member that looks better: at high noise on the paper's hard
             # lens the simpler radial 1 is within the margin and 20 % worse over the image)
-            looks = [(c, m) for c, m in moves if _better(c, best, n_obs, with_cv, k_se=0.0)
+            looks = [(c, m) for c, m in moves if (_better(c, best, n_obs, with_cv, k_se=0.0) and could_win(c, best))
                      or (family != "polynomial" and c.n_coeffs < best.n_coeffs
                          and not _better(best, c, n_obs, with_cv, k_se=STEP_DOWN_SE.get(family)))]
             looks.sort(key=lambda cm: (cm[0].n_coeffs > best.n_coeffs, _sse(cm[0], with_cv)))  # simpler first
