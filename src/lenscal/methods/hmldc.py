@@ -133,7 +133,8 @@ def hmldc(obs: Observations, *, model="auto", radial=None, tangential=None, pris
         if reject:  # and again with the chosen model
             rf, mask, dist = clean(obs, lambda: rf, refit, mask=mask)
         diag["model_selection"] = sel.table(sum(v.count for v in obs_in.views))
-        one = sel.chosen.one_to_one if not (mask is not None and mask.any()) else \
+        # the selection's dense check holds unless the outliers changed the fit (its corners are obs_in's)
+        one = sel.chosen.one_to_one if rf is sel.refinement else \
             check_one_to_one(rf.model, obs.image_size, observed=without(obs, mask).corners().reshape(-1, 2))
         warnings = list(sel.notes)
     else:
