@@ -19,7 +19,8 @@ paper's radial 2 with tangential terms; rational 0/1 with tangential terms, the 
 fisheye radial 3). At every fitted member all
 members are scored about its fit; the search fits the unvisited neighbour of a fitted member (one
 coefficient more or less, the thin prism; in the wide families also the tangential terms, and
-for the rational both orders at once) that looks better than the current choice, simpler
+for the rational both orders at once) that looks better than the current choice (a richer
+polynomial member: better by ``LOOK_SE``), simpler
 ones first (the rule below can only choose a member that was fitted), and scores it at its own
 fit; in the wide families, whose base members are richer than many lenses need, it also fits
 simpler neighbours the margin does not reject, and a neighbour whose estimate is not one-to-one
