@@ -189,3 +189,25 @@ def test_sandwich_is_x_normal_x(missing):
             np.testing.assert_allclose(A, (Jd.T * ww) @ Jd, rtol=1e-11, atol=1e-9 * np.abs(A).max())
         finally:
             refine_module.PRODUCT_ELEMENTS = chunked
+
+
+def test_refinement_stops_when_chi2_no_longer_moves():
+    """From a converged fit with one corner removed (what the outlier screening does), the soft
+    lens's flat centre valley made the LM crawl 29-43 steps, each lowering chi^2 by 1e-4-1e-2;
+    with ``chi2_tol`` (default 0.01) it stops within a few, at a chi^2 within 0.2 of the crawl's."""
+    from lenscal.methods import hmldc
+    sim = simulate("soft", 1.0, rng=1)
+    c = hmldc(sim.train, radial=2, outliers="keep")  # the paper's model, as the screening
+    rv = np.array([c.poses[n]["rvec"] for n in sim.train.names])
+    tv = np.array([c.poses[n]["tvec"] for n in sim.train.names])
+    q_views = [v.corners.copy() for v in sim.train.views]
+    q_views[14][922] = np.nan
+    p3 = sim.train.board.object_points()
+    kw = dict(image_size=SIZE, centre_prior=(c.distortion.centre, 0.0), centre_sigma=0.02 * np.hypot(*SIZE),
+              max_iter=200)
+    quick = refine_full(q_views, p3, c.distortion, c.camera_matrix, rv, tv, **kw)
+    crawl = refine_full(q_views, p3, c.distortion, c.camera_matrix, rv, tv, chi2_tol=0.0, **kw)
+    assert quick.diagnostics["success"] and crawl.diagnostics["success"]
+    assert quick.diagnostics["iterations"] <= 5 < crawl.diagnostics["iterations"]
+    sigma2 = quick.diagnostics["noise_px"] ** 2
+    assert 0 <= 2 * (quick.diagnostics["cost"] - crawl.diagnostics["cost"]) / sigma2 < 0.2

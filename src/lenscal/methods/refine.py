@@ -30,6 +30,11 @@ from ..estimation.lm import solve_arrow
 __all__ = ["refine_full", "FullRefinement", "view_blocks", "ViewBlocks"]
 
 
+# the refinement also stops when a step lowers chi^2 (cost / (sigma^2 / 2)) by less than this:
+# ftol relative to the cost (about dof sigma^2 / 2) is that many chi^2 units per dof
+CHI2_TOL = 0.01
+
+
 @dataclass(frozen=True)
 class FullRefinement:
     model: DistortionModel
@@ -272,7 +277,7 @@ class _PaddedJacobian:
 
 def refine_full(q_views, p_board, model: DistortionModel, K, rvecs, tvecs, *, image_size, fix_centre=False,
                 centre_prior=None, prior_about="principal_point", loss="linear", f_scale=1.0, max_iter=100,
-                exact=False, ftol=1e-8, centre_sigma=None) -> FullRefinement:
+                exact=False, ftol=1e-8, centre_sigma=None, chi2_tol=CHI2_TOL) -> FullRefinement:
     """Jointly refine (fx, fy, cx, cy), poses (rvec, tvec per view) and the distortion (+ centre).
 
     ``q_views``: (N, 2) distorted corners per view (NaN = missing); ``p_board``: (N, 3) board points.
@@ -291,7 +296,12 @@ def refine_full(q_views, p_board, model: DistortionModel, K, rvecs, tvecs, *, im
     about M sigma^2 / 2, so 1e-8 is a change of chi^2 by ~1e-8 M (3e-4 for 15 views of 1120
     corners): statistically nothing. Tighter only crawls along the flat centre valley (1e-9: 9.9
     instead of 7.2 iterations on 25 simulated data sets, field errors equal to 3 digits) and
-    spends rejected steps on round-off. The damping starts
+    spends rejected steps on round-off. ``chi2_tol``: the LM's ftol is at least ``chi2_tol / dof``,
+    a step lowering chi^2 by less than ``chi2_tol`` (0.01) ends it whatever the data's size: on the
+    soft lens the refit after setting one corner aside crawled 29-43 steps along the valley, each
+    lowering chi^2 by 1e-4-1e-2 (0.08 in all), now 2 (the paper's simulation, hard/soft, sigma
+    0.1-1, seeds 0-7: mean field errors equal to 3 digits, the final fit's mean steps 6.1 -> 4.4).
+    The damping starts
     at 1e-6 (of the Moré scale): from Zhang's closed-form start the first Gauss-Newton steps are
     good (13.9 -> 10.2 LM iterations on average over 15 simulated data sets vs 1e-4, same optima).
     Every residual below 1e-8 px is an exact fit (noise-free simulation) and stops it ("atol"):
@@ -398,7 +408,7 @@ def refine_full(q_views, p_board, model: DistortionModel, K, rvecs, tvecs, *, im
     if not exact:
         prob = _PaddedProblem(q_views, p_board, masks, model.centre)
     res = levenberg_marquardt(residual_exact if exact else residual_first_order, x0, loss=loss, f_scale=f_scale,
-                              loss_group=2, max_iter=max_iter, ftol=ftol, xtol=1e-10, gtol=1e-10, atol=1e-8,
+                              loss_group=2, max_iter=max_iter, ftol=max(ftol, chi2_tol / dof), xtol=1e-10, gtol=1e-10, atol=1e-8,
                               lambda0=1e-6, shrink_on_reject=True,
                               linear_solver=lambda A, b: solve_arrow(A, b, 4 + nf, 6))  # views' poses eliminated
     Kx, theta, poses = unpack(res.x)
