@@ -408,8 +408,8 @@ def refine_full(q_views, p_board, model: DistortionModel, K, rvecs, tvecs, *, im
     if not exact:
         prob = _PaddedProblem(q_views, p_board, masks, model.centre)
     res = levenberg_marquardt(residual_exact if exact else residual_first_order, x0, loss=loss, f_scale=f_scale,
-                              loss_group=2, max_iter=max_iter, ftol=max(ftol, chi2_tol / dof), xtol=1e-10, gtol=1e-10, atol=1e-8,
-                              lambda0=1e-6, shrink_on_reject=True,
+                              loss_group=2, max_iter=max_iter, ftol=max(ftol, chi2_tol / dof), xtol=1e-10,
+                              gtol=1e-10, atol=1e-8, lambda0=1e-6, shrink_on_reject=True,
                               linear_solver=lambda A, b: solve_arrow(A, b, 4 + nf, 6))  # views' poses eliminated
     Kx, theta, poses = unpack(res.x)
     rr = res.residual[:2 * N].reshape(N, 2)

@@ -65,6 +65,7 @@ def _difference_rows(nu, nv):
     return np.vstack(rows)
 
 
+CLOSED_FORM_POINTS = 100_000  # the closed form's basis weights of this many points at a time (13 MB)
 
 
 class SplineModel(XYAssembledModel):
@@ -311,8 +312,12 @@ class SplineModel(XYAssembledModel):
         q_in = c + S * np.asarray(x_in, float)
         target = c + S * np.asarray(x_out, float)
         m = self.shape[0] * self.shape[1]
-        rhs = target - self.base_model.forward(q_in)  # (n, 2) px
-        BB, Br = self.basis_products(q_in[:, 0], q_in[:, 1], rhs)
+        BB, Br = np.zeros((m, m)), np.zeros((2, m))
+        for i in range(0, len(q_in), CLOSED_FORM_POINTS):  # a chunk of points at a time: bounded memory
+            q = q_in[i:i + CLOSED_FORM_POINTS]
+            parts = self.basis_products(q[:, 0], q[:, 1], target[i:i + CLOSED_FORM_POINTS] - self.base_model.forward(q))
+            BB += parts[0]
+            Br += parts[1]
         A = self.penalty_matrix()[:, :2 * m]
         N = A.T @ A
         g = np.zeros(2 * m)
