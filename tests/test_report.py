@@ -431,6 +431,22 @@ def test_cli_bad_input_through_main(files, tmp_path, capsys, monkeypatch):
     assert "--observations" in capsys.readouterr().err
 
 
+def test_cli_skips_empty_views_when_asked(files, tmp_path, capsys):
+    """A corner file with a view that found no corner (as real detections have): refused with the
+    flag named, read with ``--skip-empty-views`` (as ``calibrate`` reads it)."""
+    import json
+    from lenscal import cli
+    d = json.loads(Path(files["train"]).read_text())
+    d["views"].append({"name": "blank", "corners": [None] * len(d["views"][0]["corners"])})
+    obs = tmp_path / "with_blank.json"
+    obs.write_text(json.dumps(d))
+    out = tmp_path / "r.html"
+    base = ["report", "--model", str(files["model"]), "--observations", str(obs), "--output", str(out)]
+    assert cli.main(base) == 2 and not out.exists()
+    assert "--skip-empty-views" in capsys.readouterr().err
+    assert cli.main(base + ["--skip-empty-views", "--no-progress"]) == 0 and out.exists()
+
+
 # ------------------------------------------------------------------------------ real browser
 _CHECK_SCRIPT = """<script>
 window.addEventListener("load", function () {

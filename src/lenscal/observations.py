@@ -155,7 +155,8 @@ def validate(obs: Observations) -> None:
             raise InputError(f"corner {i} of view {v.name!r} at ({c[i, 0]:.6g}, {c[i, 1]:.6g}) is not a pixel "
                              f"position (|u|, |v| must be below {MAX_COORDINATE:.0e} px)")
         if v.count == 0:
-            raise InputError(f"view {v.name!r} has no detected corners (all null); drop it or skip empty views")
+            raise InputError(f"view {v.name!r} has no detected corners (all null); drop it, or skip empty views "
+                             f"(`--skip-empty-views`, `skip_empty=True`)")
 
 
 def check_in_image(obs: Observations, source: str = "") -> None:

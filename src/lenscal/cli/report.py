@@ -13,8 +13,8 @@ def _cmd_report(args) -> int:
     from ..calibration import load_model
     from ..observations import load_observations
     calib = load_model(args.model)
-    obs = load_observations(args.observations)
-    test = load_observations(args.test) if args.test else None
+    obs = load_observations(args.observations, skip_empty=args.skip_empty_views)
+    test = load_observations(args.test, skip_empty=args.skip_empty_views) if args.test else None
     truth = None
     if args.truth:
         from ..evaluation import as_truth
@@ -40,6 +40,7 @@ def register_cli(subparsers) -> None:
     p.add_argument("--observations", required=True, metavar="FILE",
                    help="the training observations (lenscal.observations/1)")
     p.add_argument("--test", metavar="FILE", help="held-out observations to evaluate on")
+    p.add_argument("--skip-empty-views", action="store_true", help="ignore views with no detected corner")
     p.add_argument("--truth", metavar="FILE", help="lenscal.truth/1 file of a simulation (field and parameter errors)")
     p.add_argument("--images", metavar="DIR", help="folder of the calibration images: one or two are shown undistorted")
     p.add_argument("--title", help="page title")
