@@ -77,6 +77,23 @@ def test_richer_only_when_better_by_a_standard_error():
     assert S._choose([clear, simple], 1000, True) is clear
 
 
+def test_family_choice_is_the_simplest_member_within_the_margin_of_the_best():
+    """The one-standard-error rule: the simplest member that the best (lowest held-out error) does
+    not beat by the margin. ``b`` beats ``a`` by the margin (a small consistent gain) and ``c`` is
+    the best but noisy against ``a``: the chain of pairwise replacements (``_choose``) climbs to
+    ``b``; the rule keeps ``a``, as the best does not beat it by the margin."""
+    n = 20
+    wobble = 0.2 * np.r_[1.0, -1.0].repeat(n // 2)
+    a = S.Candidate("rational", {"num": 0}, 3, heldout_sse=np.full(n, 1.0))
+    b = S.Candidate("rational", {"num": 1}, 5, heldout_sse=np.full(n, 0.98))
+    c = S.Candidate("rational", {"num": 2}, 8, heldout_sse=np.full(n, 0.97) + wobble)
+    assert S._better(b, a, 1000, True) and not S._better(c, a, 1000, True)
+    assert S._choose([a, b, c], 1000, True) is b
+    assert S._within_margin_of_best([a, b, c], 1000, True) is a
+    assert S._within_margin_of_best([b, c], 1000, True) is b
+    assert S._within_margin_of_best([a, b], 1000, True) is b  # the best beats a by the margin
+
+
 def test_richer_members_fitted_only_when_their_estimate_could_win():
     """A richer polynomial member is fitted only when its estimate beats the choice by LOOK_SE:
     on the soft lens (k1 only; seed 2, where radial 3-5 look better "at all" and none wins) the

@@ -395,6 +395,21 @@ def _choose(cands, n_obs, with_cv, prefer=None, prefer_first=False):
     return cur
 
 
+def _within_margin_of_best(cands, n_obs, with_cv):
+    """The family's choice among its fitted members: the simplest one the member of the lowest
+    held-out error does not beat by the margin (the one-standard-error rule; among equally many
+    coefficients the lower error). :func:`_choose`'s chain of pairwise replacements measures each
+    richer member against the current choice, so a member with a small consistent gain that is
+    not the best can carry the choice up (fisheye-stereo-left: rational 2/2 over 1/1, whose
+    exports are faithful where 2/2's miss); here every member is measured against the best.
+    Without cross-validation: :func:`_choose`."""
+    if not with_cv:
+        return _choose(cands, n_obs, with_cv)
+    best = min(cands, key=lambda c: _sse(c, True))
+    near = [c for c in cands if c is best or not _better(best, c, n_obs, True)]
+    return min(near, key=lambda c: (c.n_coeffs, _sse(c, True)))
+
+
 def _final_choice(finalists, n_obs, with_cv, wide_lens):
     """The choice among the families' choices. On a wide lens the wide families' (fisheye,
     rational) choice, by parsimony between them (the fisheye first among equally many
@@ -573,7 +588,7 @@ def select_model(obs, *, scale="auto", refine_options=None, families=("polynomia
                 break
             cur_key, cur_rf = visited
         members[family] = list(own.values())
-        return _choose(list(own.values()), n_obs, with_cv) if own else None
+        return _within_margin_of_best(list(own.values()), n_obs, with_cv) if own else None
 
     members = {}  # family -> its members fitted in full (admissible)
     reasons = {}
