@@ -25,9 +25,11 @@ ones first (the rule below can only choose a member that was fitted), and scores
 fit; in the wide families, whose base members are richer than many lenses need, it also fits
 simpler neighbours the margin does not reject, and a neighbour whose estimate is not one-to-one
 (its own fit may be: started from the closed form on its neighbour's fit when the estimate is
-beyond the corners' reach). The choice
-among the members fitted so far (:func:`_choose`) is the simplest unless a richer one is better by
-more than ``K_SE`` standard errors of the per-view differences; among members with as many
+beyond the corners' reach). While searching, the current choice among the members fitted so far
+(:func:`_choose`) is the simplest unless a richer one is better by more than ``K_SE`` standard
+errors of the per-view differences; the family's choice at the end is the simplest fitted member
+the best one does not beat by that margin (:func:`_within_margin_of_best`, the one-standard-error
+rule); among members with as many
 coefficients, the fisheye family's first on a wide lens (held-out views cannot see the image
 corners, where the families part; a fisheye lens's projection is that family's), the polynomial's
 otherwise. The families' choices then compete the same way, except that on a wide lens the
@@ -504,9 +506,10 @@ def select_model(obs, *, scale="auto", refine_options=None, families=("polynomia
         fitted member that looks better than the current choice (in the wide families also a
         simpler one not worse by the margin), simpler ones first (parsimony can only choose a
         member that was fitted), then the most promising, fits it in full from its
-        estimate and scores it at its own fit; the choice among the members fitted so far is
-        :func:`_choose`'s (the simpler unless the richer is better by the margin), from their own
-        scores. It stops when no such neighbour is left, or after ``MAX_STEPS`` fits."""
+        estimate and scores it at its own fit; the current choice among the members fitted so far
+        is :func:`_choose`'s (the simpler unless the richer is better by the margin), from their
+        own scores. It stops when no such neighbour is left, or after ``MAX_STEPS`` fits; the
+        family's choice is then :func:`_within_margin_of_best`'s."""
         def key(cfg):
             return (family, tuple(sorted(cfg.items())))
         def could_win(c, best):
