@@ -474,7 +474,7 @@ def select_model(obs, *, scale="auto", refine_options=None, families=("polynomia
     notes = []
     if with_cv:
         criterion = (f"leave-one-view-out cross-validation ({n_folds} folds, held-out reprojection error); the "
-                     f"simpler model unless the richer one is better by {K_SE:g} standard error")
+                     f"simplest model that the best one does not beat by {K_SE:g} standard error")
     else:
         criterion = "Bayesian information criterion on the training residuals"
         notes.append(f"{V} views are too few for cross-validation (it needs {MIN_CV_VIEWS}): "
