@@ -478,7 +478,10 @@ def select_model(obs, *, scale="auto", refine_options=None, families=("polynomia
     else:
         criterion = "Bayesian information criterion on the training residuals"
         notes.append(f"{V} views are too few for cross-validation (it needs {MIN_CV_VIEWS}): "
-                     f"the model was chosen by the Bayesian information criterion instead")
+                     f"the model was chosen by the Bayesian information criterion instead, which is less "
+                     f"reliable (on the paper's simulated hard lens with 4-5 views it takes radial 1 where "
+                     f"the lens needs radial 2: ~3x the field error over the image); give {MIN_CV_VIEWS}+ views "
+                     f"or force the model")
     observed = obs.corners().reshape(-1, 2)
     table = {}
 
