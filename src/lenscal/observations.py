@@ -156,7 +156,7 @@ def validate(obs: Observations) -> None:
                              f"position (|u|, |v| must be below {MAX_COORDINATE:.0e} px)")
         if v.count == 0:
             raise InputError(f"view {v.name!r} has no detected corners (all null); drop it, or skip empty views "
-                             f"(`--skip-empty-views`, `skip_empty=True`)")
+                             "(`--skip-empty-views`, `skip_empty=True`)")
 
 
 def check_in_image(obs: Observations, source: str = "") -> None:
