@@ -171,20 +171,31 @@ class SplineModel(XYAssembledModel):
                 f"centre=({self.centre[0]:.3f}, {self.centre[1]:.3f}), scale=({self.scale[0]:g}, {self.scale[1]:g}))")
 
     # -- the field ------------------------------------------------------------------------
+    def _cell_weights(self, qx, qy):
+        """Each pixel's cell and its 4 x 4 basis weights: ``first`` (N,) the cell's first basis index
+        (its functions are ``first + _local_offsets()``), ``W`` (N, 4 v, 4 u), and for derivatives the 1-D
+        weights' slopes ``(wu, dwu / hu, wv, dwv / hv)`` (each (4, N), per px)."""
+        nx, ny = self.config["cells"]
+        u0, v0, u1, v1 = self.config["domain"]
+        hu, hv = (u1 - u0) / nx, (v1 - v0) / ny
+        ku, wu, dwu = bspline_weights((np.ravel(np.asarray(qx, float)) - u0) / hu, nx)
+        kv, wv, dwv = bspline_weights((np.ravel(np.asarray(qy, float)) - v0) / hv, ny)
+        W = wv.T[:, :, None] * wu.T[:, None, :]
+        return kv * self.shape[0] + ku, W, (wu, dwu / hu, wv, dwv / hv)
+
+    def _local_offsets(self):
+        """(4 v, 4 u) offsets of a cell's 16 basis functions from its first one."""
+        four = np.arange(4)
+        return four[:, None] * self.shape[0] + four[None, :]
+
     def field_xy(self, qx, qy, level, values=True):
         """``S F`` at pixels ``qx``, ``qy`` (one shape ``s``): ``(Fx, Fy)`` px (None with
         ``values=False``), ``(dFx/du, dFx/dv, dFy/du, dFy/dv)`` (level >= 1) and the basis
         (nu nv,) + ``s`` (level 2: d(S_i F_i)/d coeff_i = S_i basis)."""
-        nx, ny = self.config["cells"]
-        u0, v0, u1, v1 = self.config["domain"]
-        hu, hv = (u1 - u0) / nx, (v1 - v0) / ny
         nu, nv = self.shape
         shape = np.shape(qx)
-        ku, wu, dwu = bspline_weights((np.ravel(qx) - u0) / hu, nx)
-        kv, wv, dwv = bspline_weights((np.ravel(qy) - v0) / hv, ny)
-        four = np.arange(4)
-        idx = (kv[:, None, None] + four[None, :, None]) * nu + (ku[:, None, None] + four[None, None, :])  # (N,4,4)
-        W = wv.T[:, :, None] * wu.T[:, None, :]   # (N, 4 v, 4 u)
+        first, W, (wu, dwu, wv, dwv) = self._cell_weights(qx, qy)
+        idx = first[:, None, None] + self._local_offsets()  # (N, 4 v, 4 u)
         S = self.scale
         C = self.field_coeffs
         F = dF = B = None
@@ -193,12 +204,12 @@ class SplineModel(XYAssembledModel):
         if values:
             F = (S[0] * np.einsum("nij,nij->n", Cx, W).reshape(shape), S[1] * np.einsum("nij,nij->n", Cy, W).reshape(shape))
         if level >= 1:
-            Wu = wv.T[:, :, None] * (dwu.T[:, None, :] / hu)
-            Wv = (dwv.T[:, :, None] / hv) * wu.T[:, None, :]
+            Wu = wv.T[:, :, None] * dwu.T[:, None, :]
+            Wv = dwv.T[:, :, None] * wu.T[:, None, :]
             dF = tuple((s * np.einsum("nij,nij->n", Cc, Wd)).reshape(shape)
                        for s, Cc in ((S[0], Cx), (S[1], Cy)) for Wd in (Wu, Wv))
         if level >= 2:
-            n = len(ku)
+            n = len(first)
             B = np.zeros((nu * nv, n))
             B[idx.reshape(n, 16).T, np.arange(n)] = W.reshape(n, 16).T
             B = B.reshape((nu * nv,) + shape)
@@ -280,17 +291,11 @@ class SplineModel(XYAssembledModel):
         """``B B^T`` (m, m) and ``rhs^T B^T`` (2, m) of the field's basis ``B`` (m, n) at the pixels
         ``qx``, ``qy`` (n,), ``rhs`` (n, 2), from the basis's sparsity: each point weighs the
         4 x 4 functions of its cell, so ``B B^T`` is a sum of one 16 x 16 product per cell."""
-        nx, ny = self.config["cells"]
-        u0, v0, u1, v1 = self.config["domain"]
-        nu, nv = self.shape
-        ku, wu, _ = bspline_weights((np.asarray(qx, float) - u0) / ((u1 - u0) / nx), nx)
-        kv, wv, _ = bspline_weights((np.asarray(qy, float) - v0) / ((v1 - v0) / ny), ny)
-        n = len(ku)
-        four = np.arange(4)
-        local = (four[:, None] * nu + four[None, :]).ravel()           # (16,) offsets in a cell
-        first = kv * nu + ku                                             # (n,) the cell's first basis
-        W = (wv.T[:, :, None] * wu.T[:, None, :]).reshape(n, 16)        # (n, 16) the weights
-        m = nu * nv
+        first, W, _ = self._cell_weights(qx, qy)
+        n = len(first)
+        W = W.reshape(n, 16)
+        local = self._local_offsets().ravel()  # (16,) offsets in a cell
+        m = self.shape[0] * self.shape[1]
         BB, Br = np.zeros((m, m)), np.zeros((2, m))
         order = np.argsort(first, kind="stable")
         W, rhs = W[order], np.asarray(rhs, float)[order]
