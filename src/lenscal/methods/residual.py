@@ -25,7 +25,7 @@ from ..models.one_to_one import check_one_to_one
 from .common import refine
 from .fit import fit_closed_form
 from .refine import FullRefinement
-from .select import K_SE, MIN_CV_VIEWS, _folds, _prior_terms, _score_family, _view_blocks, describe
+from .select import K_SE, MIN_CV_VIEWS, _folds, _prior_terms, _score_family, _view_blocks, describe, sum_se
 
 __all__ = ["default_cells", "fit_residual_field", "heldout_field", "try_residual_field", "SMOOTH_LADDER"]
 
@@ -172,7 +172,7 @@ def _compare(held, base_held, k_se, min_gain, n_corners):
     errors of the per-view differences, ``min_gain`` of the held-out RMS and ``min_gain /
     MIN_FIELD_GAIN * MIN_FIELD_GAIN_PX`` px? -> (bool, gain px^2, SE px^2)."""
     d = held - base_held
-    se = float(np.sqrt(len(d)) * np.std(d, ddof=1))
+    se = sum_se(d)
     r_field, r_base = np.sqrt(held.sum() / n_corners), np.sqrt(base_held.sum() / n_corners)
     ok = (d.sum() < -k_se * se and r_field <= (1 - min_gain) * r_base
           and r_base - r_field >= min_gain / MIN_FIELD_GAIN * MIN_FIELD_GAIN_PX)

@@ -64,7 +64,7 @@ from .extrapolation import INNER_QUANTILE, outer_energies
 from .fit import _valley_parameterisation, fit_closed_form
 from .refine import ViewBlocks, view_blocks
 
-__all__ = ["select_model", "fit_from_anchor", "Selection", "ladder", "neighbours", "describe", "check_support", "RICHEST", "BASE_MEMBER",
+__all__ = ["select_model", "fit_from_anchor", "Selection", "sum_se", "ladder", "neighbours", "describe", "check_support", "RICHEST", "BASE_MEMBER",
            "MIN_CV_VIEWS", "data_half_angle"]
 
 RICHEST = {"polynomial": {"radial": 6, "tangential": True, "prism": True},
@@ -337,6 +337,12 @@ def _score_family(obs, rf, family, fold_of, n_folds, with_cv):
     return out
 
 
+def sum_se(d) -> float:
+    """The standard error of ``d.sum()`` for per-view differences ``d`` (V,) taken as independent
+    draws: ``sqrt(V) * std(d)`` (0 for a single view)."""
+    return float(np.sqrt(len(d)) * np.std(d, ddof=1)) if len(d) > 1 else 0.0
+
+
 def _better(rich, simple, n_obs, with_cv, k_se=None):
     """Is ``rich`` better than ``simple``: held-out error lower by more than ``k_se`` (default
     :data:`K_SE`) standard errors of the per-view differences (cross-validation), or a lower BIC
@@ -344,8 +350,7 @@ def _better(rich, simple, n_obs, with_cv, k_se=None):
     k_se = K_SE if k_se is None else k_se
     if with_cv:
         d = rich.heldout_sse - simple.heldout_sse
-        se = np.sqrt(len(d)) * np.std(d, ddof=1) if len(d) > 1 else 0.0
-        return bool(d.sum() < -k_se * se)
+        return bool(d.sum() < -k_se * sum_se(d))
     n2 = 2 * n_obs
 
     def bic(c):
@@ -669,7 +674,7 @@ def _extrapolation_tie_break(obs, pick, members, n_obs, refine_options, observed
     cur = scored[0]  # the simplest, replaced by one that predicts the outer corners better by the margin
     for c in scored[1:]:
         d = c.outer_sse - cur.outer_sse
-        if d.sum() < -K_SE * np.sqrt(len(d)) * np.std(d, ddof=1):
+        if d.sum() < -K_SE * sum_se(d):
             cur = c
     if cur is not pick and not _admissible(cur, obs, observed, dense=True):
         cur = pick
@@ -706,7 +711,7 @@ def check_support(obs, rf, family, config) -> str | None:
         return None
     best = min(nested, key=lambda c: c.heldout_sse.sum())
     d = mine.heldout_sse - best.heldout_sse
-    if not d.sum() > np.sqrt(V) * np.std(d, ddof=1):
+    if not d.sum() > sum_se(d):
         return None
     N = sum(v.count for v in obs.views)
     rms = lambda c: float(np.sqrt(c.heldout_sse.sum() / N))  # noqa: E731
