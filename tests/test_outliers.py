@@ -7,7 +7,7 @@ import pytest
 import lenscal
 from lenscal.evaluation import field_errors
 from lenscal.evaluation.synthetic import simulate
-from lenscal.methods.outliers import flag, outlier_list, outlier_mask, without
+from lenscal.methods.outliers import K_SIGMA, flag, outlier_list, outlier_mask, threshold, without
 from lenscal.observations import Observations, View
 
 
@@ -37,6 +37,23 @@ def test_flag_scale_is_robust():
     m = flag(d)
     assert m[0, :5].all()
     assert m.sum() - 5 <= 2  # Gaussian tail above 4.5 sigma: 4e-5 per corner
+
+
+def test_threshold_grows_with_the_corners_so_clean_data_lose_almost_none():
+    """Gaussian residuals of 15 views x 1120 corners: the fixed 4.5 sigma sets aside ~0.7 inliers per
+    data set (probability exp(-4.5^2/2) each), the size-aware threshold ~0.05."""
+    assert threshold(240) == K_SIGMA and threshold(1000) == K_SIGMA
+    assert threshold(16800) == pytest.approx(5.05, abs=0.01)
+    assert threshold(840000) > threshold(16800)
+    rng = np.random.default_rng(1)
+    fixed = sized = 0
+    n_sets = 60
+    for _ in range(n_sets):
+        d = np.hypot(*rng.normal(0, 0.3, (2, 15, 1120)))
+        fixed += flag(d, K_SIGMA).sum()
+        sized += flag(d, threshold(d.size)).sum()
+    assert fixed / n_sets > 0.3
+    assert sized / n_sets < 0.15
 
 
 def test_outliers_found_and_named(sim):

@@ -19,7 +19,7 @@ from ..models.one_to_one import check_one_to_one
 from .common import (add_field_uncertainty, finish, fit_full, fit_summary, initial_model, model_config,
                      model_template, pinhole_start, record_refinement)
 from .common import refine as refine_stage
-from .outliers import K_SIGMA, clean, outlier_list, without
+from .outliers import clean, outlier_list, threshold, without
 from .select import BASE_MEMBER, check_support, describe, fit_from_anchor, select_model
 from .fit import fit_homography_constrained, theta_uncertainty
 from .validate import method_entry
@@ -162,9 +162,9 @@ def hmldc(obs: Observations, *, model="auto", radial=None, tangential=None, pris
             n_all = sum(v.count for v in obs.views)
             w0 = listed[0]
             warnings.append(f"{len(listed)} of {n_all} corners ({len(listed) / n_all:.2%}) set aside as outliers "
-                            f"(residual above {K_SIGMA:g} robust standard deviations of their view; the worst: view "
-                            f"{w0['view']} corner {w0['corner']}, {w0['residual_px']:.2f} px); `outliers=\"keep\"` "
-                            f"keeps them")
+                            f"(residual above {threshold(n_all):.2f} robust standard deviations of their view; the "
+                            f"worst: view {w0['view']} corner {w0['corner']}, {w0['residual_px']:.2f} px); "
+                            f"`outliers=\"keep\"` keeps them")
         obs = without(obs, mask) if mask.any() else obs
     diag["one_to_one"] = one.to_dict()
     diag["distortion_fit"]["scale_during_fit"] = float(rf.model.scale[0])

@@ -1,11 +1,14 @@
 """Gross outliers among the corners: found from the residuals of a fit, set aside, named.
 
 A corner is an outlier when its residual in the distorted image (observed minus re-projected
-through K, its view's pose and the distortion) exceeds ``K_SIGMA`` robust standard deviations of
-its view. The scale is robust (the residuals' median, as a Rayleigh distribution's: a few gross
+through K, its view's pose and the distortion) exceeds :func:`threshold` robust standard deviations
+of its view. The scale is robust (the residuals' median, as a Rayleigh distribution's: a few gross
 errors do not inflate it), per view (the noise grows with the board's tilt) and never below half
-of the scale of all views (a view of few corners). With Gaussian noise a 2-D residual exceeds 4.5
-standard deviations with probability exp(-4.5^2/2) = 4e-5: clean data lose next to nothing.
+of the scale of all views (a view of few corners). With Gaussian noise a 2-D residual exceeds k
+standard deviations with probability exp(-k^2/2): 4e-5 at 4.5, so that a fixed 4.5 would set aside
+0.7 inliers of 15 views of 1120 corners and 34 of a 750-view file. The threshold grows with the
+number of corners instead, so that clean data lose ``FALSE_ALARMS`` corners in expectation
+whatever their size (4.5 up to ~1250 corners, 5.05 at 16 800, 5.8 at 840 000).
 
 :func:`clean` iterates: fit, flag every corner (set aside ones included, so that a corner wrongly
 flagged while the fit was pulled by the outliers comes back), refit without the flagged ones,
@@ -19,11 +22,19 @@ import numpy as np
 from ..estimation.pinhole import project_views
 from ..observations import Observations, View
 
-__all__ = ["K_SIGMA", "MAX_ROUNDS", "residuals", "flag", "without", "clean", "outlier_list", "outlier_mask"]
+__all__ = ["K_SIGMA", "FALSE_ALARMS", "threshold", "MAX_ROUNDS", "residuals", "flag", "without", "clean", "outlier_list", "outlier_mask"]
 
-K_SIGMA = 4.5
+K_SIGMA = 4.5        # the least threshold, robust standard deviations
+FALSE_ALARMS = 0.05  # inliers (Gaussian noise) a data set loses in expectation
 MAX_ROUNDS = 4
 RAYLEIGH_MEDIAN = float(np.sqrt(2 * np.log(2)))  # median of |r| / sigma for a 2-D Gaussian residual
+
+
+def threshold(n_corners: int) -> float:
+    """The outlier threshold (robust standard deviations) for ``n_corners`` corners: the k at which
+    their expected count beyond k sigma, ``n exp(-k^2/2)``, is ``FALSE_ALARMS``, never below
+    ``K_SIGMA``."""
+    return max(K_SIGMA, float(np.sqrt(2 * np.log(max(n_corners, 1) / FALSE_ALARMS))))
 
 
 def residuals(obs: Observations, model, K, rvecs, tvecs) -> np.ndarray:
@@ -66,13 +77,16 @@ def without(obs: Observations, mask: np.ndarray) -> Observations:
     return Observations(obs.image_size, obs.board, views)
 
 
-def clean(obs: Observations, fit, refit, *, mask=None, k_sigma: float = K_SIGMA, rounds: int = MAX_ROUNDS):
-    """Fit, set the outliers aside and refit until the set is stable.
+def clean(obs: Observations, fit, refit, *, mask=None, k_sigma: float | None = None, rounds: int = MAX_ROUNDS):
+    """Fit, set the outliers aside and refit until the set is stable (``k_sigma`` None: the
+    :func:`threshold` of ``obs``'s corners).
 
     ``fit()`` -> a FullRefinement of ``obs`` without the corners of ``mask`` (V, N) (none when
     None); ``refit(obs_in, rf)`` -> the FullRefinement of the inliers ``obs_in`` started from
     ``rf``. Returns ``(rf, mask (V, N), dist (V, N))``: the final fit (of the inliers), the
     outliers and every corner's residual distance px."""
+    if k_sigma is None:
+        k_sigma = threshold(sum(v.count for v in obs.views))
     rf = fit()
     mask = np.zeros((len(obs), obs.board.size), bool) if mask is None else np.array(mask, bool)
     dist = residuals(obs, rf.model, rf.K, rf.rvecs, rf.tvecs)
