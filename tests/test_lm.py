@@ -110,6 +110,17 @@ def test_nonzero_residual_matches_scipy():
     assert ours.gradient_norm < 1e-6
 
 
+def test_result_carries_the_jacobian_at_its_solution():
+    """The Jacobian the residual function returned at ``x`` (reused for covariances instead of a
+    second evaluation), the residual with it."""
+    res = levenberg_marquardt(rosenbrock, np.array([-1.2, 1.0]), max_iter=200)
+    r, J = rosenbrock(res.x, True)
+    np.testing.assert_array_equal(res.jacobian, J)
+    np.testing.assert_array_equal(res.residual, r)
+    still = levenberg_marquardt(rosenbrock, np.array([-1.2, 1.0]), max_iter=0)
+    np.testing.assert_array_equal(still.jacobian, rosenbrock(np.array([-1.2, 1.0]), True)[1])
+
+
 def test_max_iter_is_reported_as_failure():
     res = levenberg_marquardt(rosenbrock, [-1.2, 1.0], max_iter=3)
     assert not res.success

@@ -52,7 +52,8 @@ class LMResult:
 
     ``cost`` = 0.5 * sum(rho(r^2)) at ``x``; ``status`` one of "gtol", "ftol", "xtol", "atol" (success),
     "max_iter", "singular", "stalled" (failure); ``normal_matrix`` = J^T W J at ``x`` (None for a
-    matrix-free Jacobian run with ``return_normal=False``).
+    matrix-free Jacobian run with ``return_normal=False``); ``jacobian`` = the Jacobian object at
+    ``x`` (the one the residual function returned there), for a caller's covariance.
     """
 
     x: np.ndarray
@@ -65,6 +66,7 @@ class LMResult:
     residual: np.ndarray
     normal_matrix: np.ndarray | sp.spmatrix | None
     gradient_norm: float
+    jacobian: object = None
 
 
 def add_dense_rows(A, g, E, r, w=None):
@@ -513,7 +515,7 @@ def levenberg_marquardt(residual, x0, *, loss="linear", f_scale=1.0, loss_group=
     if A is None and return_normal:
         A = J.normal_matrix()
     return LMResult(x=x, cost=cost, success=success, status=status, message=message, nit=nit,
-                    nfev=nfev, residual=r, normal_matrix=A, gradient_norm=gnorm)
+                    nfev=nfev, residual=r, normal_matrix=A, gradient_norm=gnorm, jacobian=J)
 
 
 # --------------------------------------------------------------------------- many small problems

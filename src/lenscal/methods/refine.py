@@ -449,7 +449,7 @@ def _view_noise_uncertainty(residual, res, T, names, starts, counts, dof, loss="
     ``sigma_px`` per view. Also returned: the same with the views as clusters (meat
     ``V/(V-1) sum_j g_j g_j^T``, ``g_j = J^T W_j r`` the score of view j's residuals), which holds
     when a view's corner errors are correlated (real data) but needs many views (rank <= V)."""
-    r, jac = residual(res.x, True)
+    r, jac = (res.residual, res.jacobian) if res.jacobian is not None else residual(res.x, True)
     M = 2 * int(np.sum(counts))
     if loss == "linear":
         w = np.ones(len(r))
