@@ -22,7 +22,8 @@ import numpy as np
 from ..estimation.pinhole import project_views
 from ..observations import Observations, View
 
-__all__ = ["K_SIGMA", "FALSE_ALARMS", "threshold", "MAX_ROUNDS", "residuals", "flag", "without", "clean", "outlier_list", "outlier_mask"]
+__all__ = ["K_SIGMA", "FALSE_ALARMS", "threshold", "MAX_ROUNDS", "residuals", "flag", "without", "clean",
+           "outlier_list", "outlier_mask"]
 
 K_SIGMA = 4.5        # the least threshold, robust standard deviations
 FALSE_ALARMS = 0.05  # inliers (Gaussian noise) a data set loses in expectation
