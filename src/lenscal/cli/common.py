@@ -82,7 +82,8 @@ def add_fit_options(p):
     g.add_argument("--max-iter", type=int, help="LM iteration limit")
     g.add_argument("--outliers", choices=["reject", "keep"],
                    help="hmldc: 'reject' (default) sets aside corners beyond 4.5 robust standard deviations of "
-                        "their view and names them; 'keep' fits every corner")
+                        "their view (more with more than ~1250 corners, so that clean data lose 0.05 corners in "
+                        "expectation) and names them; 'keep' fits every corner")
     g.add_argument("--residual", choices=["none", "spline", "auto"],
                    help="hmldc: a smooth residual field (cubic B-spline over the image) on top of the model: 'spline' "
                         "always, 'auto' when held-out views say it helps (--set residual_cells=[nx,ny], default 8 "

@@ -65,8 +65,9 @@ def hmldc(obs: Observations, *, model="auto", radial=None, tangential=None, pris
     max_iter : int
         Iteration limit of every LM stage.
     outliers : "reject" or "keep"
-        "reject" (default): corners whose residual exceeds 4.5 robust standard deviations of their
-        view are set aside (iteratively, :mod:`lenscal.methods.outliers`) and named in
+        "reject" (default): corners whose residual exceeds k robust standard deviations of their
+        view (k = 4.5, more for more than ~1250 corners: :func:`lenscal.methods.outliers.threshold`)
+        are set aside (iteratively, :mod:`lenscal.methods.outliers`) and named in
         ``diagnostics["outliers"]``; "keep": every corner counts.
     residual : None, "none", "spline" or "auto"
         A smooth residual field (tensor cubic B-spline over the image, :mod:`lenscal.methods.residual`)
