@@ -546,3 +546,13 @@ def test_page_renders_in_chromium(page, tmp_path):
     keep = os.environ.get("LENSCAL_REPORT_SCREENSHOT")
     if keep:
         shutil.copyfile(shot, keep)
+
+
+def test_model_section_shows_the_model_spread(page, calib):
+    import html
+    spread = calib.diagnostics["model_selection"]["spread"]
+    text = html.unescape(page)
+    if spread["members"]:
+        assert "tied model" in text and all(m["model"] in text for m in spread["members"])
+    else:
+        assert "no other model fitted in full predicts held-out views" in text

@@ -10,6 +10,7 @@ import warnings
 from pathlib import Path
 
 from ..errors import EstimationError, InputError
+from ..methods.spread import spread_line
 
 __all__ = ["Parser", "option_value", "fit_options", "add_fit_options", "parse_board", "add_detect_options",
            "detect_from_args", "charuco_from_args", "check_alpha", "OUTPUT_DIR_FILES", "check_output_dir",
@@ -279,4 +280,7 @@ def selection_lines(selection: dict, limit: int = 6) -> list[str]:
                    f"{rejected[0]['model']}: {rejected[0].get('rejected', '')})")
     for n in selection.get("notes", []):
         out.append(f"  note: {n}")
+    spread = spread_line(selection.get("spread"))
+    if spread:
+        out.append(f"  {spread}")
     return out

@@ -21,6 +21,7 @@ from .common import (add_field_uncertainty, finish, fit_full, fit_summary, initi
 from .common import refine as refine_stage
 from .outliers import clean, outlier_list, threshold, without
 from .select import BASE_MEMBER, check_support, describe, fit_from_anchor, select_model
+from .spread import model_spread, spread_warning
 from .fit import fit_homography_constrained, theta_uncertainty
 from .validate import method_entry
 
@@ -167,6 +168,11 @@ def hmldc(obs: Observations, *, model="auto", radial=None, tangential=None, pris
                             f"worst: view {w0['view']} corner {w0['corner']}, {w0['residual_px']:.2f} px); "
                             f"`outliers=\"keep\"` keeps them")
         obs = without(obs, mask) if mask.any() else obs
+    if auto:
+        spread = model_spread(rf.model, {c.name: c.fitted.model for c in sel.tied}, obs.image_size,
+                              corners=obs.corners().reshape(-1, 2))
+        diag["model_selection"]["spread"] = spread
+        warnings.extend(w for w in [spread_warning(spread)] if w)
     diag["one_to_one"] = one.to_dict()
     diag["distortion_fit"]["scale_during_fit"] = float(rf.model.scale[0])
     if warnings:

@@ -196,6 +196,7 @@ class Selection:
     criterion: str
     notes: list = field(default_factory=list)
     n_outer: int = 0   # outer corners of the extrapolation test (0: not run)
+    tied: list = field(default_factory=list)  # other admissible fitted members neither it nor they beat by the margin
 
     def table(self, n_corners) -> dict:
         """JSON data for ``diagnostics["model_selection"]``: one row per candidate."""
@@ -638,8 +639,10 @@ def select_model(obs, *, scale="auto", refine_options=None, families=("polynomia
         pick, n_outer = _extrapolation_tie_break(obs, pick, members, n_obs, refine_options, observed, notes)
     for f, r in reasons.items():
         notes.append(f"{f} family: {r}")
+    tied = [c for c in table.values() if c is not pick and c.fitted is not None and c.one_to_one is not None
+            and c.one_to_one.ok and not _better(pick, c, n_obs, with_cv) and not _better(c, pick, n_obs, with_cv)]
     return Selection(refinement=pick.fitted, chosen=pick, candidates=list(table.values()), criterion=criterion,
-                     notes=notes, n_outer=n_outer)
+                     notes=notes, n_outer=n_outer, tied=tied)
 
 
 MAX_TIED = 5  # the extrapolation test refits at most this many tied members (the simplest)

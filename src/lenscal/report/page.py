@@ -12,6 +12,7 @@ from .._runtime import stage
 from ..calibration import Calibration
 from ..errors import EstimationError, InputError, LenscalError
 from ..models import OpenCVModel, PolynomialModel, SplineModel
+from ..methods.spread import spread_line
 from ..evaluation.coverage import MIN_REGION_FILL, REGION_NAMES, coverage_advice, image_coverage
 from ..observations import Observations
 from .analysis import (_cells, _check_inputs, _corner_effects, _exaggeration, _get, _has_K, _image_paths, _meaning,
@@ -677,6 +678,20 @@ def _section_model(c):
                   rows, left=(0, 5, 6))
     for n in sel.get("notes", []):
         out += _note(_esc(n))
+    spread = sel.get("spread")
+    if isinstance(spread, dict) and not spread.get("members"):
+        out += _note(_esc(spread_line(spread)))
+    elif isinstance(spread, dict):
+        out += _note("Models the data cannot tell from the chosen one (neither predicts held-out views better by the "
+                     "margin) and how far apart it and they put the same ray in the image (px of the captured image, "
+                     "up to a homography of the undistorted image): where they part, the data do not decide the "
+                     "distortion (the model-choice part of its uncertainty; the field uncertainty below is the "
+                     "noise part).")
+        out += _table(["tied model", "RMS over the image px", "largest px", "RMS inside the boards' hull px",
+                       "largest inside px"],
+                      [[_esc(r["model"]), _f(r.get("rms_px"), ".3g"), _f(r.get("max_px"), ".3g"),
+                        _f(r.get("board_rms_px"), ".3g"), _f(r.get("board_max_px"), ".3g")]
+                       for r in spread["members"]], left=(0,))
     return out
 
 
