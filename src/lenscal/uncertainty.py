@@ -40,8 +40,8 @@ from .errors import InputError
 from .models import DistortionModel
 
 __all__ = ["GRID", "REGION_GRID", "NOTE", "image_grid", "inside_polygon", "convex_hull", "theta_covariance",
-           "homography_tangent", "gauge_free_jacobian", "field_covariance", "field_std", "field_uncertainty",
-           "unavailable", "summary_line"]
+           "homography_tangent", "gauge_free_jacobian", "field_covariance", "field_std", "hull_pixels",
+           "field_uncertainty", "unavailable", "summary_line"]
 
 GRID = (33, 25)          # the whole-image grid of the field error
 REGION_GRID = (65, 49)   # the grid whose points inside the training boards' hull make the region
@@ -169,27 +169,37 @@ def field_std(model: DistortionModel, cov, q, *, gauge) -> np.ndarray:
     return np.sqrt(np.clip(C[:, 0, 0] + C[:, 1, 1], 0, None))
 
 
-def field_uncertainty(model: DistortionModel, cov, image_size, *, corners=None) -> dict:
+def hull_pixels(image_size, hull, grid=REGION_GRID):
+    """The pixels of a ``grid`` (nx, ny) over the image inside the convex, counter-clockwise
+    ``hull`` (M, 2; from :func:`convex_hull`); None without a hull or with fewer than 8 inside."""
+    if hull is None:
+        return None
+    g = image_grid(image_size, *grid)
+    pts = g[inside_polygon(g, hull)]
+    return pts if len(pts) >= 8 else None
+
+
+def field_uncertainty(model: DistortionModel, cov, image_size, *, corners=None, hull=None) -> dict:
     """The summary stored as ``diagnostics["field_uncertainty"]``: ``rms_px`` and ``max_px`` of
     :func:`field_std` over the whole-image grid (:data:`GRID`, gauge the same grid, as the field
     error's ``image``), ``board_rms_px`` / ``board_max_px`` over the pixels of :data:`REGION_GRID`
     inside the convex hull of ``corners`` (the training corners, distorted px; gauge those
-    pixels, as the field error's ``train_region``; None without them), and the ``note``."""
+    pixels, as the field error's ``train_region``; None without them; ``hull``: their
+    :func:`convex_hull` when already computed), and the ``note``."""
     grid = image_grid(image_size, *GRID)
     s = field_std(model, cov, grid, gauge=grid)
     ok = np.isfinite(s)
     out = {"rms_px": float(np.sqrt(np.mean(s[ok] ** 2))), "max_px": float(np.max(s[ok])),
            "board_rms_px": None, "board_max_px": None, "grid": list(GRID), "failed": int((~ok).sum()),
            "note": NOTE}
-    hull = None if corners is None else convex_hull(corners)
-    if hull is not None:
-        region = image_grid(image_size, *REGION_GRID)
-        pts = region[inside_polygon(region, hull)]
-        if len(pts) >= 8:
-            sb = field_std(model, cov, pts, gauge=pts)
-            sb = sb[np.isfinite(sb)]
-            out.update(board_rms_px=float(np.sqrt(np.mean(sb ** 2))), board_max_px=float(np.max(sb)),
-                       board_points=int(len(sb)))
+    if hull is None and corners is not None:
+        hull = convex_hull(corners)
+    pts = hull_pixels(image_size, hull)
+    if pts is not None:
+        sb = field_std(model, cov, pts, gauge=pts)
+        sb = sb[np.isfinite(sb)]
+        out.update(board_rms_px=float(np.sqrt(np.mean(sb ** 2))), board_max_px=float(np.max(sb)),
+                   board_points=int(len(sb)))
     return out
 
 

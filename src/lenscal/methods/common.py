@@ -146,18 +146,19 @@ def finish(obs, model, K, rvecs, tvecs, method, options, diagnostics, t0) -> Cal
                        method=method, options=options, diagnostics=diagnostics, poses=poses)
 
 
-def add_field_uncertainty(calib: Calibration, obs) -> Calibration:
+def add_field_uncertainty(calib: Calibration, obs, *, hull=None) -> Calibration:
     """``calib`` with ``diagnostics["field_uncertainty"]`` (:func:`lenscal.uncertainty.field_uncertainty`):
     the fit's covariance of the distortion propagated to the ideal image up to a homography, over
-    the whole image and inside the hull of the corners of ``obs`` (the inliers fitted); its
-    seconds in ``seconds``. When it cannot be computed: every number None and the reason in
+    the whole image and inside the hull of the corners of ``obs`` (the inliers fitted; ``hull``:
+    that hull when already computed); its seconds in ``seconds``. When it cannot be computed: every number None and the reason in
     ``unavailable``."""
     t = time.perf_counter()
     try:
         cov = calib.theta_covariances()
         if not np.all(np.isfinite(cov)):
             raise ValueError("the fit's covariance of the distortion is not finite (a degenerate fit)")
-        fu = field_uncertainty(calib.distortion, cov, calib.image_size, corners=obs.corners().reshape(-1, 2))
+        fu = field_uncertainty(calib.distortion, cov, calib.image_size, corners=obs.corners().reshape(-1, 2),
+                               hull=hull)
     except (InputError, np.linalg.LinAlgError, ValueError) as e:
         calib.diagnostics["field_uncertainty"] = unavailable(e)
         return calib

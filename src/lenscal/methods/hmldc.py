@@ -14,6 +14,7 @@ import numpy as np
 from ..calibration import Calibration
 from ..errors import EstimationError, InputError
 from ..observations import Observations
+from ..uncertainty import convex_hull
 from .._checks import check_int
 from ..models.one_to_one import check_one_to_one
 from .common import (add_field_uncertainty, finish, fit_full, fit_summary, initial_model, model_config,
@@ -168,9 +169,9 @@ def hmldc(obs: Observations, *, model="auto", radial=None, tangential=None, pris
                             f"worst: view {w0['view']} corner {w0['corner']}, {w0['residual_px']:.2f} px); "
                             f"`outliers=\"keep\"` keeps them")
         obs = without(obs, mask) if mask.any() else obs
+    hull = convex_hull(obs.corners().reshape(-1, 2))  # the inliers' (for the spread and the field uncertainty)
     if auto:
-        spread = model_spread(rf.model, {c.name: c.fitted.model for c in sel.tied}, obs.image_size,
-                              corners=obs.corners().reshape(-1, 2))
+        spread = model_spread(rf.model, {c.name: c.fitted.model for c in sel.tied}, obs.image_size, hull=hull)
         diag["model_selection"]["spread"] = spread
         warnings.extend(w for w in [spread_warning(spread)] if w)
     diag["one_to_one"] = one.to_dict()
@@ -178,7 +179,8 @@ def hmldc(obs: Observations, *, model="auto", radial=None, tangential=None, pris
     if warnings:
         diag["warnings"] = warnings
     record_refinement(diag, rf, obs, fix_centre)
-    return add_field_uncertainty(finish(obs, rf.model, rf.K, rf.rvecs, rf.tvecs, "hmldc", options, diag, t0), obs)
+    return add_field_uncertainty(finish(obs, rf.model, rf.K, rf.rvecs, rf.tvecs, "hmldc", options, diag, t0), obs,
+                                 hull=hull)
 
 
 def _residual_field(obs, rf, one, diag, residual, cells, ro):

@@ -15,9 +15,9 @@ pinhole: the least-squares fit of ``U(q)`` onto ``U'(q)``, as the field error's)
 through the member's distortion: ``|D'(A(U(q))) - q|`` is how far apart the two models put the
 same ray in the image. (In ideal pixels, as the field error and the field uncertainty are, the
 same differences grow without bound towards 90 degrees on a wide lens.) Over the whole image
-(33 x 25 grid, also the homography's set) and over the pixels of a 65 x 49 grid inside the
+(33 x 25 grid, also the homography's set) and over the pixels of the same grid inside the
 convex hull of the corners (the homography fitted there), as the field uncertainty's two
-numbers. Pixels where either model fails are left out. The summary is the farthest member's.
+numbers (its grid inside the hull is finer). Pixels where either model fails are left out. The summary is the farthest member's.
 """
 from __future__ import annotations
 
@@ -25,7 +25,7 @@ import numpy as np
 
 from ..errors import EstimationError
 from ..estimation.pinhole import apply_homography, fit_homography
-from ..uncertainty import GRID, REGION_GRID, convex_hull, image_grid, inside_polygon
+from ..uncertainty import GRID, convex_hull, hull_pixels, image_grid
 
 __all__ = ["SPREAD_WARN_PX", "ray_distances", "model_spread", "spread_line", "spread_warning"]
 
@@ -50,11 +50,11 @@ def ray_distances(model, other, q):
     return d
 
 
-def model_spread(model, others: dict, image_size, *, corners=None) -> dict | None:
+def model_spread(model, others: dict, image_size, *, corners=None, hull=None) -> dict:
     """The spread of ``others`` (name -> DistortionModel, the members tied with ``model``) about
     ``model``, px of the captured image: per member its ``rms_px`` / ``max_px`` over the whole
     image and ``board_rms_px`` / ``board_max_px`` inside the hull of ``corners`` (distorted px;
-    None without them), ``failed``: the image grid's pixels left out (a model fails there: no
+    None without them; ``hull``: that hull when already computed), ``failed``: the image grid's pixels left out (a model fails there: no
     ray, or the ray beyond the other's reach), ``distortion``: its fitted model (``to_dict``);
     the same numbers of the farthest member (the
     largest RMS over the image) at the top, with its name in ``farthest`` (all None, and no
@@ -64,12 +64,9 @@ def model_spread(model, others: dict, image_size, *, corners=None) -> dict | Non
     if not others:
         return empty
     grid = image_grid(image_size, *GRID)
-    hull = None if corners is None else convex_hull(corners)
-    region = None
-    if hull is not None:
-        g = image_grid(image_size, *REGION_GRID)
-        region = g[inside_polygon(g, hull)]
-        region = region if len(region) >= 8 else None
+    if hull is None and corners is not None:
+        hull = convex_hull(corners)
+    region = hull_pixels(image_size, hull, GRID)  # coarser than the field uncertainty's: the spread is smooth
     rows = []
     for name, other in others.items():
         row = {"model": name, "rms_px": None, "max_px": None, "board_rms_px": None, "board_max_px": None,
