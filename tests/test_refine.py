@@ -211,3 +211,27 @@ def test_refinement_stops_when_chi2_no_longer_moves():
     assert quick.diagnostics["iterations"] <= 5 < crawl.diagnostics["iterations"]
     sigma2 = quick.diagnostics["noise_px"] ** 2
     assert 0 <= 2 * (quick.diagnostics["cost"] - crawl.diagnostics["cost"]) / sigma2 < 0.2
+
+
+def test_a_distort_direction_model_refines_with_its_own_jacobians():
+    """A model closed form in the distort direction (cv2.fisheye's Kannala-Brandt) takes its
+    residual's Jacobians from its closed form at the projected points (the Newton inverse's
+    implicit-function Jacobians are the undistort direction's): from a start 5 px off the true
+    centre with zero coefficients the refinement reaches the noise in a few steps (with the wrong
+    Jacobians it stopped at 1.0 px RMS, the noise being 0.25)."""
+    from lenscal.models import make_model
+    sim = simulate("fisheye", 0.1, rng=0, n_train=6)
+    truth = sim.camera.distortion
+    n = len(sim.train)
+    rv = np.array([v["rvec"] for v in sim.views[:n]])
+    tv = np.array([v["tvec"] for v in sim.views[:n]])
+    start = make_model("kannala_brandt", centre=np.asarray(truth.centre) + [-3.0, 4.0], scale=truth.scale)
+    q_views = [v.corners for v in sim.train.views]
+    rf = refine_full(q_views, sim.train.board.object_points(), start, sim.camera.K, rv, tv,
+                     image_size=sim.train.image_size)
+    at_truth = refine_full(q_views, sim.train.board.object_points(), truth, sim.camera.K, rv, tv,
+                           image_size=sim.train.image_size)
+    d = rf.diagnostics
+    assert d["success"] and d["iterations"] <= 8
+    assert d["rms_px"] < 1.001 * at_truth.diagnostics["rms_px"]
+    np.testing.assert_allclose(rf.model.centre, truth.centre, atol=0.3)

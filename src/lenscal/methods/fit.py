@@ -258,11 +258,14 @@ class _FirstOrderTransfer:
 
 
 class _ExactTransfer:
-    """Exact distorted-image residual ``D(q_p) - q_obs`` (Newton inverse of the closed-form
-    undistortion, warm-started), with implicit-function Jacobians at the last evaluated points."""
+    """Exact distorted-image residual ``D(q_p) - q_obs`` with its Jacobians at the last evaluated
+    points: for a model closed form in the undistort direction, ``D`` is the Newton inverse
+    (warm-started) and the Jacobians the implicit function theorem's; for one closed form in the
+    distort direction, ``D`` and its Jacobians are the closed form's at ``q_p``."""
 
     def __init__(self, m, q_obs, q0=None):
         self.m, self.q_obs, self.q_d = m, q_obs, (q_obs if q0 is None else q0)
+        self.q_p = None
         self.ok = True
         self._jac = None
 
@@ -270,12 +273,16 @@ class _ExactTransfer:
         q_d = self.m.distort(q_p, q0=self.q_d)
         if not np.all(np.isfinite(q_d)):
             return None
-        self.q_d, self._jac = q_d, None
+        self.q_p, self.q_d, self._jac = q_p, q_d, None
         return q_d - self.q_obs
 
     def _jacobians(self):
         if self._jac is None:
-            self._jac = self.m.inverse_jacobians(self.q_d)
+            if self.m.closed_form == "distort":
+                _, dq, dt = self.m.forward(self.q_p, jacobians=True)
+                self._jac = (dq, dt)
+            else:
+                self._jac = self.m.inverse_jacobians(self.q_d)
         return self._jac
 
     def dres_dqp(self):
