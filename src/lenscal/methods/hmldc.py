@@ -155,9 +155,14 @@ def hmldc(obs: Observations, *, model="auto", radial=None, tangential=None, pris
             warnings.append(support)
     field = residual if residual in ("spline", "auto") else ("auto" if residual is None and auto and FIELD_BY_DEFAULT
                                                              else None)
+    obs_fit = obs if mask is None or not mask.any() else without(obs, mask)  # the inliers
+    hull = convex_hull(obs_fit.corners().reshape(-1, 2))  # for the spread and the field uncertainty
+    if auto:  # about the parametric choice, before a residual field: its tied members tie with it
+        spread = model_spread(rf.model, {c.name: c.fitted.model for c in sel.tied}, obs.image_size, hull=hull)
+        diag["model_selection"]["spread"] = dict(spread, about=sel.chosen.name)
+        warnings.extend(w for w in [spread_warning(diag["model_selection"]["spread"])] if w)
     if field is not None:
-        rf, one = _residual_field(obs if mask is None or not mask.any() else without(obs, mask), rf, one, diag,
-                                  field, residual_cells, ro)
+        rf, one = _residual_field(obs_fit, rf, one, diag, field, residual_cells, ro)
     if reject:
         listed = outlier_list(obs, mask, dist)
         diag["outliers"] = listed
@@ -169,11 +174,6 @@ def hmldc(obs: Observations, *, model="auto", radial=None, tangential=None, pris
                             f"worst: view {w0['view']} corner {w0['corner']}, {w0['residual_px']:.2f} px); "
                             f"`outliers=\"keep\"` keeps them")
         obs = without(obs, mask) if mask.any() else obs
-    hull = convex_hull(obs.corners().reshape(-1, 2))  # the inliers' (for the spread and the field uncertainty)
-    if auto:
-        spread = model_spread(rf.model, {c.name: c.fitted.model for c in sel.tied}, obs.image_size, hull=hull)
-        diag["model_selection"]["spread"] = spread
-        warnings.extend(w for w in [spread_warning(spread)] if w)
     diag["one_to_one"] = one.to_dict()
     diag["distortion_fit"]["scale_during_fit"] = float(rf.model.scale[0])
     if warnings:

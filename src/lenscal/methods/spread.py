@@ -17,7 +17,9 @@ same ray in the image. (In ideal pixels, as the field error and the field uncert
 same differences grow without bound towards 90 degrees on a wide lens.) Over the whole image
 (33 x 25 grid, also the homography's set) and over the pixels of the same grid inside the
 convex hull of the corners (the homography fitted there), as the field uncertainty's two
-numbers (its grid inside the hull is finer). Pixels where either model fails are left out. The summary is the farthest member's.
+numbers (its grid inside the hull is finer). Pixels where either model fails are left out. The
+summary is the farthest member's. hmldc compares them with the parametric choice (``about``),
+before a residual field on top: they tie with it, not with the field.
 """
 from __future__ import annotations
 
@@ -93,14 +95,16 @@ def spread_line(spread) -> str | None:
     if not isinstance(spread, dict):
         return None
     if spread.get("rms_px") is None:
-        return ("model spread: no other model fitted in full predicts held-out views as well as the chosen one "
-                "(members only estimated to second order are not compared)" if not spread.get("members") else
+        return (f"model spread: no other model fitted in full predicts held-out views as well as "
+                f"{spread.get('about') or 'the chosen model'} (members only estimated to second order are not "
+                f"compared)" if not spread.get("members") else
                 "model spread: the tied models could not be compared (a model fails over the image)")
     n = len(spread.get("members", []))
     board = spread.get("board_rms_px")
     board = f"; inside the boards' hull RMS {board:.4f} px" if board is not None else ""
     failed = f"; {spread['failed']} grid pixel(s) left out where a model fails" if spread.get("failed") else ""
-    return (f"model spread ({n} other model(s) fitted in full predict held-out views as well as the chosen one; their "
+    about = spread.get("about") or "the chosen model"
+    return (f"model spread ({n} other model(s) fitted in full predict held-out views as well as {about}; their "
             f"rays land this far from its, px of the image up to a homography; the farthest, {spread['farthest']}): "
             f"RMS {spread['rms_px']:.4f} px over the image, max {spread['max_px']:.4f} px{board}{failed}")
 
@@ -116,6 +120,6 @@ def spread_warning(spread) -> str | None:
     where = ("" if inside is None else f"; inside the boards' hull up to {inside:.2f} px" +
              (": the undistortion beyond it is one model's extrapolation" if inside <= SPREAD_WARN_PX else ""))
     return (f"the data do not decide the distortion everywhere: {spread['farthest']} predicts held-out views as "
-            f"well as the chosen model but puts rays up to {spread['max_px']:.1f} px away from it in the image "
+            f"well as {spread.get('about') or 'the chosen model'} but puts rays up to {spread['max_px']:.1f} px away from it in the image "
             f"(RMS {spread['rms_px']:.2f} px){where}; views with the board near the image's corners and edges "
             f"would decide it")

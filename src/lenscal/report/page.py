@@ -682,8 +682,9 @@ def _section_model(c):
     if isinstance(spread, dict) and not spread.get("members"):
         out += _note(_esc(spread_line(spread)))
     elif isinstance(spread, dict):
-        out += _note("Models the data cannot tell from the chosen one (neither predicts held-out views better by the "
-                     "margin) and how far apart it and they put the same ray in the image (px of the captured image, "
+        out += _note(f"Models the data cannot tell from {_esc(spread.get('about') or 'the chosen one')} (neither "
+                     "predicts held-out views better by the margin) and how far apart it and they put the same ray in "
+                     "the image (px of the captured image, "
                      "up to a homography of the undistorted image): where they part, the data do not decide the "
                      "distortion (the model-choice part of its uncertainty; the field uncertainty below is the "
                      "noise part).")
