@@ -13,13 +13,15 @@ grid) and inside the boards' hull (RMS), whether it warned (RMS over the image a
 ``SPREAD_WARN_PX``), and against the truth, measured the same way
 (``lenscal.methods.spread.ray_distances(truth, model, grid)``: a model's rays against the true
 ones, px of the image, up to a homography): the chosen model's error and the farthest tied
-member's; and the field uncertainty's RMS over the image (the noise part). The spread is not an error estimate of the chosen model: it is how wrong the choice
+member's; and the field uncertainty's RMS over the image (the noise part), in ideal px and in px of
+the captured image (``captured_rms_px``), with whether its own warning fired (above
+``EXTRAPOLATION_WARN_PX``). The spread is not an error estimate of the chosen model: it is how wrong the choice
 could have been among models the data leave open; where it warns, the farthest member's true
 error shows whether choosing it would indeed have been that wrong.
 
 Real data (``--real DIR``): every ``DIR/*/corners.*.json`` (views without corners skipped), the
 same columns without the truth, with the field uncertainty's RMS over the image beside (the
-noise part; ideal px, see ``bench_field_uncertainty.py``).
+noise part, as above; ``bench_field_uncertainty.py`` checks it).
 """
 from __future__ import annotations
 
@@ -45,8 +47,10 @@ def row(obs, truth=None):
     sel = calib.diagnostics["model_selection"]
     sp = sel.get("spread")
     out = {"chosen": sel["chosen"], "tied": 0 if sp is None else len(sp["members"]), "spread": sp,
-           "warned": any("do not decide the distortion" in w for w in calib.diagnostics.get("warnings", [])),
-           "field_uncertainty_rms": calib.diagnostics.get("field_uncertainty", {}).get("rms_px")}
+           "warned": any("predicts held-out views as well" in w for w in calib.diagnostics.get("warnings", [])),
+           "noise_warned": any("by the noise alone" in w for w in calib.diagnostics.get("warnings", [])),
+           "field_uncertainty_rms": calib.diagnostics.get("field_uncertainty", {}).get("rms_px"),
+           "field_uncertainty_captured_rms": calib.diagnostics.get("field_uncertainty", {}).get("captured_rms_px")}
     if truth is not None:
         grid = image_grid(obs.image_size, *GRID)
         out["chosen_error"] = _rms_max(ray_distances(truth, calib.distortion, grid))
@@ -60,10 +64,15 @@ def _f(x, fmt=".3f"):
     return "-" if x is None else format(x, fmt)
 
 
+def _fu(r):
+    return (f"{_f(r['field_uncertainty_rms'])} / {_f(r['field_uncertainty_captured_rms'])}"
+            + (" (yes)" if r["noise_warned"] else ""))
+
+
 def simulation(levels, sigmas, seeds):
     print("| lens, σ px, seed | chosen | tied | spread RMS / max over the image | inside the hull RMS | warned | "
           "chosen's error vs truth RMS / max | farthest tied member's error vs truth RMS | "
-          "field uncertainty RMS over the image (noise, ideal px) |")
+          "field uncertainty RMS over the image: ideal px / captured px (warned) |")
     print("|---|---|---|---|---|---|---|---|---|")
     warned = wrong = 0
     for level in levels:
@@ -78,15 +87,15 @@ def simulation(levels, sigmas, seeds):
                     wrong += int(fe[0] is not None and fe[0] > SPREAD_WARN_PX)
                 print(f"| {level} {sigma:g} {seed} | {r['chosen']} | {r['tied']} | {_f(sp.get('rms_px'))} / "
                       f"{_f(sp.get('max_px'))} | {_f(sp.get('board_rms_px'), '.4f')} | {'yes' if r['warned'] else ''} | "
-                      f"{_f(ce[0])} / {_f(ce[1])} | {_f(fe[0])} | {_f(r['field_uncertainty_rms'])} |")
+                      f"{_f(ce[0])} / {_f(ce[1])} | {_f(fe[0])} | {_fu(r)} |")
                 sys.stdout.flush()
-    print(f"\nwarned on {warned} data sets; on {wrong} of them the farthest tied member is more than "
+    print(f"\nthe spread warned on {warned} data sets; on {wrong} of them the farthest tied member is more than "
           f"{SPREAD_WARN_PX:g} px RMS from the truth over the image")
 
 
 def real(root):
     print("| data set | chosen | tied | farthest | spread RMS / max over the image | inside the hull RMS | "
-          "pixels left out | warned | field uncertainty RMS over the image (noise, ideal px) |")
+          "pixels left out | warned | field uncertainty RMS over the image: ideal px / captured px (warned) |")
     print("|---|---|---|---|---|---|---|---|---|")
     for f in sorted(Path(root).glob("*/corners.*.json")):
         r = row(lenscal.load_observations(f, skip_empty=True))
@@ -95,7 +104,7 @@ def real(root):
         name = f"{f.parent.name}[{f.name.split('.')[1]}]"
         print(f"| {name} | {r['chosen']} | {r['tied']} | {sp.get('farthest', '-')} | {_f(sp.get('rms_px'))} / "
               f"{_f(sp.get('max_px'))} | {_f(sp.get('board_rms_px'), '.4f')} | {sp.get('failed', '-')} | "
-              f"{'yes' if r['warned'] else ''} | {_f(r['field_uncertainty_rms'])} |")
+              f"{'yes' if r['warned'] else ''} | {_fu(r)} |")
         sys.stdout.flush()
 
 

@@ -104,3 +104,18 @@ def test_the_default_calibration_reports_the_spread_of_its_fitted_tied_members()
         assert m["board_rms_px"] < m["rms_px"]  # the boards decide the distortion better than the corners
     warned = any("do not decide the distortion" in w for w in calib.diagnostics.get("warnings", []))
     assert warned == (spread["rms_px"] > SPREAD_WARN_PX)
+
+
+def test_a_circular_fisheye_seen_only_near_its_centre_is_warned_about(shared_data):
+    """fisheye-stereo-left: the boards reach 47 % of the half-diagonal; beyond them neither the noise
+    nor the choice among tied models decides where a ray lands (both warnings); the hull is decided."""
+    obs = lenscal.load_observations(shared_data / "fisheye-stereo-left" / "corners.opencv.json")
+    calib = lenscal.calibrate(obs)
+    fu = calib.diagnostics["field_uncertainty"]
+    spread = calib.diagnostics["model_selection"]["spread"]
+    assert fu["captured_rms_px"] > 10 * SPREAD_WARN_PX and fu["board_rms_px"] < 0.5
+    warnings = calib.diagnostics.get("warnings", [])
+    assert any("by the noise alone" in w for w in warnings)
+    if spread["members"]:
+        assert spread["board_rms_px"] < 0.5 < spread["rms_px"]
+        assert (spread["rms_px"] > SPREAD_WARN_PX) == any("predicts held-out views as well" in w for w in warnings)

@@ -245,3 +245,41 @@ def test_errors_correlated_within_a_view_are_counted():
         else:
             assert clustered > 4 * indep
             assert 0.5 < c.diagnostics["field_uncertainty"]["rms_px"] / measured < 2, (indep, clustered, measured)
+
+
+@pytest.mark.parametrize("k", [0, 1, 4])
+def test_captured_jacobian_is_where_the_perturbed_model_puts_the_ray(k):
+    """``captured=True``: the ideal-point change carried back through the model's distortion. By
+    finite differences: the perturbed model's ideal points mapped onto the model's by the best
+    homography, then distorted by the model: their distance from the pixels over the step."""
+    from lenscal.estimation.pinhole import apply_homography, fit_homography
+    m = hard_model()
+    grid = image_grid(SIZE, *GRID)
+    Jc = gauge_free_jacobian(m, grid, grid, captured=True)
+    h = [1e-3, 1e-3, 1e-3, 1e-3, 0.1, 0.1][k]
+    theta = m.theta.copy()
+    theta[k] += h
+    mp = m.with_theta(theta)
+    A = fit_homography(mp.undistort(grid), m.undistort(grid))
+    res = (m.distort(apply_homography(A, mp.undistort(grid)), q0=grid) - grid) / h
+    assert np.abs(res - Jc[:, :, k]).max() < 5e-3 * np.abs(Jc[:, :, k]).max()
+    # on this barrel lens the image is compressed towards its corners: the same ideal change is
+    # fewer captured pixels there
+    J = gauge_free_jacobian(m, grid, grid)
+    corner = np.argmax(np.hypot(*(grid - m.centre).T))
+    assert np.linalg.norm(Jc[corner, :, k]) < np.linalg.norm(J[corner, :, k])
+
+
+def test_the_summary_warns_when_the_noise_leaves_the_image_corners_undecided(fitted):
+    from lenscal.uncertainty import EXTRAPOLATION_WARN_PX, extrapolation_warning, summary_line
+    _, c = fitted
+    fu = c.diagnostics["field_uncertainty"]
+    grid = image_grid(SIZE, *GRID)
+    sc = c.field_std(grid, captured=True)
+    assert fu["captured_rms_px"] == pytest.approx(float(np.sqrt(np.mean(sc ** 2))), rel=1e-9)
+    assert fu["captured_max_px"] == pytest.approx(float(sc.max()), rel=1e-9)
+    assert "captured image" in summary_line(fu)
+    assert fu["captured_rms_px"] < EXTRAPOLATION_WARN_PX and extrapolation_warning(fu) is None
+    assert not any("do not decide" in w for w in c.diagnostics.get("warnings", []))
+    w = extrapolation_warning(dict(fu, captured_rms_px=27.5, captured_max_px=37.1))
+    assert "27.5 px RMS" in w and "37 px" in w and "corners and edges" in w

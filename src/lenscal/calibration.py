@@ -111,7 +111,7 @@ class Calibration:
             out.append(theta_covariance(self.distortion, u))
         return np.stack(out)
 
-    def field_std(self, q, *, gauge=None):
+    def field_std(self, q, *, gauge=None, captured=False):
         """Standard deviation (N,) px of the ideal position of each distorted pixel ``q`` (N, 2),
         up to the best homography over ``gauge`` (distorted px (M, 2); default the 33 x 25 grid of
         the whole image, as the field error's): ``sqrt(trace)`` of its 2x2 covariance, the larger
@@ -119,12 +119,13 @@ class Calibration:
         (:mod:`lenscal.uncertainty`). It covers the noise, not the model error (on real data a lower
         bound: split halves of the views differ by up to 2x the prediction inside the boards' hull).
         NaN where the model cannot undistort; InputError when the fit holds no covariance (methods
-        other than hmldc)."""
+        other than hmldc). ``captured``: of where each pixel's ray lands in the captured image instead
+        (px of the image)."""
         q = np.asarray(q, float)
         if q.ndim != 2 or q.shape[1] != 2:
             raise InputError(f"`q` must be (N, 2) pixels, got shape {q.shape}")
         g = image_grid(self.image_size, *GRID) if gauge is None else gauge
-        return field_std(self.distortion, self.theta_covariances(), q, gauge=g)
+        return field_std(self.distortion, self.theta_covariances(), q, gauge=g, captured=captured)
 
     @property
     def K(self):

@@ -37,15 +37,20 @@ from __future__ import annotations
 import numpy as np
 
 from .errors import InputError
+from .estimation.linalg import inv2x2
 from .models import DistortionModel
 
-__all__ = ["GRID", "REGION_GRID", "NOTE", "image_grid", "inside_polygon", "convex_hull", "theta_covariance",
+__all__ = ["GRID", "REGION_GRID", "NOTE", "EXTRAPOLATION_WARN_PX", "image_grid", "inside_polygon", "convex_hull", "theta_covariance",
            "homography_tangent", "gauge_free_jacobian", "field_covariance", "field_std", "hull_pixels",
-           "field_uncertainty", "unavailable", "summary_line"]
+           "field_uncertainty", "unavailable", "summary_line", "extrapolation_warning"]
 
 GRID = (33, 25)          # the whole-image grid of the field error
 REGION_GRID = (65, 49)   # the grid whose points inside the training boards' hull make the region
 NOTE = "covers noise, not model error"
+# px of the captured image: where a ray lands uncertain by this much in RMS over the image (by
+# the noise, or among the models the data cannot tell apart) -> a warning that the distortion
+# beyond the boards is not decided by the data
+EXTRAPOLATION_WARN_PX = 1.0
 
 
 def image_grid(image_size, nx=33, ny=25) -> np.ndarray:
@@ -125,11 +130,12 @@ def homography_tangent(u, norm=None) -> np.ndarray:
     return s * np.stack([du, dv], 1)
 
 
-def gauge_free_jacobian(model: DistortionModel, q, gauge) -> np.ndarray:
+def gauge_free_jacobian(model: DistortionModel, q, gauge, *, captured=False) -> np.ndarray:
     """``Jt(q)`` (N, 2, P + 2): the change of the ideal point of each distorted pixel ``q`` (N, 2) per
     parameter of ``model``, after the best homography change over the ``gauge`` pixels (M, 2) is
     removed (see the module's docstring). NaN rows where the model cannot undistort ``q``;
-    gauge pixels it cannot undistort are left out of the gauge."""
+    gauge pixels it cannot undistort are left out of the gauge. ``captured``: that change carried
+    back into the captured image (``(dU/dq)^-1 Jt``, px of the image: where the same ray lands)."""
     gauge = np.asarray(gauge, float).reshape(-1, 2)
     ug, _, Jg = model.undistort(gauge, jacobians=True)
     ok = np.all(np.isfinite(ug), 1) & np.all(np.isfinite(Jg), (1, 2))
@@ -142,17 +148,19 @@ def gauge_free_jacobian(model: DistortionModel, q, gauge) -> np.ndarray:
     # (8, P): the best homography change per parameter direction (8x8 normal equations, normalised)
     coef = np.linalg.solve(Tg.T @ Tg, Tg.T @ Jg[ok].reshape(-1, P))
     q = np.asarray(q, float).reshape(-1, 2)
-    if q.shape == gauge.shape and np.array_equal(q, gauge):
+    if q.shape == gauge.shape and np.array_equal(q, gauge) and not captured:
         return Jg - T_all @ coef
-    uq, _, Jq = model.undistort(q, jacobians=True)
-    return Jq - homography_tangent(uq, norm) @ coef
+    uq, dq, Jq = model.undistort(q, jacobians=True)
+    Jt = Jq - homography_tangent(uq, norm) @ coef
+    return np.matmul(inv2x2(dq), Jt) if captured else Jt
 
 
-def field_covariance(model: DistortionModel, cov, q, *, gauge) -> np.ndarray:
+def field_covariance(model: DistortionModel, cov, q, *, gauge, captured=False) -> np.ndarray:
     """(N, 2, 2) covariance px^2 of the ideal point of each pixel ``q`` (N, 2), up to the best
     homography over ``gauge``; ``cov`` (P + 2, P + 2) the covariance of ``model.theta``, or a
-    stack (K, P + 2, P + 2) of alternatives: per pixel the one of the largest trace."""
-    Jt = gauge_free_jacobian(model, q, gauge)
+    stack (K, P + 2, P + 2) of alternatives: per pixel the one of the largest trace.
+    ``captured``: carried back into the captured image (:func:`gauge_free_jacobian`)."""
+    Jt = gauge_free_jacobian(model, q, gauge, captured=captured)
     cov = np.asarray(cov, float)
     P = Jt.shape[2]
     if cov.shape[-2:] != (P, P) or cov.ndim not in (2, 3):
@@ -162,10 +170,11 @@ def field_covariance(model: DistortionModel, cov, q, *, gauge) -> np.ndarray:
     return C[pick, np.arange(len(Jt))]
 
 
-def field_std(model: DistortionModel, cov, q, *, gauge) -> np.ndarray:
+def field_std(model: DistortionModel, cov, q, *, gauge, captured=False) -> np.ndarray:
     """(N,) px: ``sqrt(trace)`` of :func:`field_covariance`, the expected length of the residual
-    displacement of each pixel's ideal point (its RMS over a grid predicts the field error's)."""
-    C = field_covariance(model, cov, q, gauge=gauge)
+    displacement of each pixel's ideal point (its RMS over a grid predicts the field error's);
+    ``captured``: of where its ray lands in the captured image instead."""
+    C = field_covariance(model, cov, q, gauge=gauge, captured=captured)
     return np.sqrt(np.clip(C[:, 0, 0] + C[:, 1, 1], 0, None))
 
 
@@ -182,14 +191,20 @@ def hull_pixels(image_size, hull, grid=REGION_GRID):
 def field_uncertainty(model: DistortionModel, cov, image_size, *, corners=None, hull=None) -> dict:
     """The summary stored as ``diagnostics["field_uncertainty"]``: ``rms_px`` and ``max_px`` of
     :func:`field_std` over the whole-image grid (:data:`GRID`, gauge the same grid, as the field
-    error's ``image``), ``board_rms_px`` / ``board_max_px`` over the pixels of :data:`REGION_GRID`
+    error's ``image``), ``captured_rms_px`` / ``captured_max_px`` the same of where each pixel's ray
+    lands in the captured image (``field_std(captured=True)``), ``board_rms_px`` / ``board_max_px``
+    over the pixels of :data:`REGION_GRID`
     inside the convex hull of ``corners`` (the training corners, distorted px; gauge those
     pixels, as the field error's ``train_region``; None without them; ``hull``: their
     :func:`convex_hull` when already computed), and the ``note``."""
     grid = image_grid(image_size, *GRID)
     s = field_std(model, cov, grid, gauge=grid)
     ok = np.isfinite(s)
+    sc = field_std(model, cov, grid, gauge=grid, captured=True)
+    sc = sc[np.isfinite(sc)]
     out = {"rms_px": float(np.sqrt(np.mean(s[ok] ** 2))), "max_px": float(np.max(s[ok])),
+           "captured_rms_px": float(np.sqrt(np.mean(sc ** 2))) if len(sc) else None,
+           "captured_max_px": float(np.max(sc)) if len(sc) else None,
            "board_rms_px": None, "board_max_px": None, "grid": list(GRID), "failed": int((~ok).sum()),
            "note": NOTE}
     if hull is None and corners is not None:
@@ -219,5 +234,21 @@ def summary_line(fu) -> str:
         return f"field uncertainty: not available ({fu.get('unavailable', 'no prediction stored')})"
     board = fu.get("board_rms_px")
     board = f", RMS {board:.4f} px inside the training boards' hull" if isinstance(board, (int, float)) else ""
+    cap = fu.get("captured_rms_px")
+    cap = (f"; where its ray lands in the captured image: RMS {cap:.4f} px over the image, max "
+           f"{fu['captured_max_px']:.4f} px" if isinstance(cap, (int, float)) else "")
     return (f"field uncertainty (std of each pixel's undistorted position up to a homography; {NOTE}): "
-            f"RMS {fu['rms_px']:.4f} px over the image, max {fu['max_px']:.4f} px{board}")
+            f"RMS {fu['rms_px']:.4f} px over the image, max {fu['max_px']:.4f} px{board}{cap}")
+
+
+def extrapolation_warning(fu) -> str | None:
+    """A warning when the noise alone leaves where a ray lands uncertain by more than
+    :data:`EXTRAPOLATION_WARN_PX` (RMS over the image, px of the captured image)."""
+    cap = fu.get("captured_rms_px") if isinstance(fu, dict) else None
+    if not isinstance(cap, (int, float)) or cap <= EXTRAPOLATION_WARN_PX:
+        return None
+    board = fu.get("board_rms_px")
+    board = f"; inside the boards' hull {board:.3f} px, ideal px" if isinstance(board, (int, float)) else ""
+    return (f"the data do not decide the distortion beyond the boards: by the noise alone, where a ray lands in "
+            f"the image is uncertain by {cap:.1f} px RMS over the image (max {fu['captured_max_px']:.0f} px{board}); "
+            f"views with the board near the image's corners and edges would decide it")

@@ -12,7 +12,7 @@ from ..calibration import Calibration
 from ..errors import EstimationError, InputError
 from ..estimation.pinhole import apply_homography, calibrate_from_homographies, fit_homographies_dlt
 from ..models import DistortionModel, PolynomialModel, make_model
-from ..uncertainty import field_uncertainty, unavailable
+from ..uncertainty import extrapolation_warning, field_uncertainty, unavailable
 from .fit import fit_closed_form
 
 __all__ = ["FAMILY_DEFAULTS", "model_config", "model_template", "initial_model", "pinhole_start", "refine",
@@ -150,7 +150,8 @@ def add_field_uncertainty(calib: Calibration, obs, *, hull=None) -> Calibration:
     """``calib`` with ``diagnostics["field_uncertainty"]`` (:func:`lenscal.uncertainty.field_uncertainty`):
     the fit's covariance of the distortion propagated to the ideal image up to a homography, over
     the whole image and inside the hull of the corners of ``obs`` (the inliers fitted; ``hull``:
-    that hull when already computed); its seconds in ``seconds``. When it cannot be computed: every number None and the reason in
+    that hull when already computed); its seconds in ``seconds``; a warning when the noise leaves
+    the distortion beyond the boards undecided (:func:`lenscal.uncertainty.extrapolation_warning`). When it cannot be computed: every number None and the reason in
     ``unavailable``."""
     t = time.perf_counter()
     try:
@@ -164,6 +165,9 @@ def add_field_uncertainty(calib: Calibration, obs, *, hull=None) -> Calibration:
         return calib
     fu["seconds"] = time.perf_counter() - t
     calib.diagnostics["field_uncertainty"] = fu
+    warning = extrapolation_warning(fu)
+    if warning:
+        calib.diagnostics.setdefault("warnings", []).append(warning)
     return calib
 
 

@@ -27,11 +27,11 @@ import numpy as np
 
 from ..errors import EstimationError
 from ..estimation.pinhole import apply_homography, fit_homography
-from ..uncertainty import GRID, convex_hull, hull_pixels, image_grid
+from ..uncertainty import EXTRAPOLATION_WARN_PX, GRID, convex_hull, hull_pixels, image_grid
 
 __all__ = ["SPREAD_WARN_PX", "ray_distances", "model_spread", "spread_line", "spread_warning"]
 
-SPREAD_WARN_PX = 1.0  # px: tied models this far apart in RMS over the image -> a warning
+SPREAD_WARN_PX = EXTRAPOLATION_WARN_PX  # px: tied models this far apart in RMS over the image -> a warning
 
 
 def ray_distances(model, other, q):

@@ -311,7 +311,11 @@ def _section_uncertainty(c):
     rows = [["RMS over the whole image (33x25 grid)", _f(fu.get("rms_px"), ".3g", "px")],
             ["largest over the whole image", _f(fu.get("max_px"), ".3g", "px")],
             ["RMS inside the training boards' hull", _f(fu.get("board_rms_px"), ".3g", "px")],
-            ["largest inside the training boards' hull", _f(fu.get("board_max_px"), ".3g", "px")]]
+            ["largest inside the training boards' hull", _f(fu.get("board_max_px"), ".3g", "px")],
+            ["where the ray lands in the captured image: RMS over the whole image",
+             _f(fu.get("captured_rms_px"), ".3g", "px")],
+            ["where the ray lands in the captured image: largest over the whole image",
+             _f(fu.get("captured_max_px"), ".3g", "px")]]
     return out + _table(["field uncertainty (noise only)", "value"], rows)
 
 
