@@ -18,7 +18,10 @@ parameters marginalised); its scalar is ``sqrt(trace)``, the expected length of 
 displacement, so that the RMS over a grid of :func:`field_std` predicts the RMS of the field
 error (the root mean square of ``|A(U_est(q)) - U_true(q)|``) over the same grid and gauge. Pixels
 of the ideal image (scaled like the distorted image, as the field error's). It covers the noise,
-not the model error (a model too poor for the lens, a board that is not flat).
+not the model error (a model too poor for the lens, a board that is not flat). Carried back
+through the model's distortion (``captured=True``: ``(dU/dq)^-1 Jt``) it is where each pixel's ray
+may land in the captured image instead: on a wide lens the ideal image's pixels grow without
+bound towards 90 degrees, the captured image's do not.
 
 Two covariances of the same final fit, the larger per pixel: each view's corners with independent
 noise of that view's level, and the views as clusters (a view's corner errors may be correlated:
@@ -40,8 +43,8 @@ from .errors import InputError
 from .estimation.linalg import inv2x2
 from .models import DistortionModel
 
-__all__ = ["GRID", "REGION_GRID", "NOTE", "EXTRAPOLATION_WARN_PX", "image_grid", "inside_polygon", "convex_hull", "theta_covariance",
-           "homography_tangent", "gauge_free_jacobian", "field_covariance", "field_std", "hull_pixels",
+__all__ = ["GRID", "REGION_GRID", "NOTE", "EXTRAPOLATION_WARN_PX", "image_grid", "inside_polygon", "convex_hull",
+           "theta_covariance", "homography_tangent", "gauge_free_jacobian", "field_covariance", "field_std", "hull_pixels",
            "field_uncertainty", "unavailable", "summary_line", "extrapolation_warning"]
 
 GRID = (33, 25)          # the whole-image grid of the field error

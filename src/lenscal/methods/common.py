@@ -151,8 +151,8 @@ def add_field_uncertainty(calib: Calibration, obs, *, hull=None) -> Calibration:
     the fit's covariance of the distortion propagated to the ideal image up to a homography, over
     the whole image and inside the hull of the corners of ``obs`` (the inliers fitted; ``hull``:
     that hull when already computed); its seconds in ``seconds``; a warning when the noise leaves
-    the distortion beyond the boards undecided (:func:`lenscal.uncertainty.extrapolation_warning`). When it cannot be computed: every number None and the reason in
-    ``unavailable``."""
+    the distortion beyond the boards undecided (:func:`lenscal.uncertainty.extrapolation_warning`).
+    When it cannot be computed: every number None and the reason in ``unavailable``."""
     t = time.perf_counter()
     try:
         cov = calib.theta_covariances()
