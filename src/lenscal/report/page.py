@@ -291,6 +291,7 @@ def _section_uncertainty(c):
     if std is None:
         return _note(f"No prediction of the field uncertainty: {_esc(why)}.")
     c.facts["field_std_rms"] = fu["rms_px"]
+    c.facts["field_std_captured_rms"] = fu.get("captured_rms_px")
     try:
         hull = training_region(c.obs)
     except InputError:
@@ -552,6 +553,12 @@ def _section_summary(c):
     tiles.append(_tile(_f(c.facts.get("max_distortion"), ".3g", "px"), "largest distortion"))
     if c.facts.get("field_std_rms") is not None:
         tiles.append(_tile(_f(c.facts["field_std_rms"], ".3g", "px"), "field uncertainty (RMS, noise only)"))
+    if c.facts.get("field_std_captured_rms") is not None:
+        tiles.append(_tile(_f(c.facts["field_std_captured_rms"], ".3g", "px"),
+                           "where rays land in the image: uncertainty (RMS, noise only)"))
+    spread = (c.calib.diagnostics.get("model_selection") or {}).get("spread") or {}
+    if spread.get("rms_px") is not None:
+        tiles.append(_tile(_f(spread["rms_px"], ".3g", "px"), "model spread over the image (RMS)"))
     tiles.append(_tile(f"{100 * c.facts.get('hull_fraction', 0):.0f}%", "image inside the training hull"))
     if c.facts.get("export_max") is not None:
         tiles.append(_tile(_f(c.facts["export_max"], ".3g", "px"), "OpenCV export max error"))
