@@ -147,3 +147,19 @@ def test_no_valid_candidate_is_an_estimation_failure(hard, monkeypatch, tmp_path
     err = capsys.readouterr().err
     assert "no candidate model is valid" in err and "Traceback" not in err
     assert not (tmp_path / "m.json").exists()
+
+
+def test_outer_corner_comparison_with_a_corner_beyond_a_models_reach():
+    """The extrapolation tie-break's comparison: inf energy (an outer corner the model cannot reach)
+    loses to finite energies, two such models do not replace each other, and no numpy warning
+    (inf - inf) leaks out."""
+    import warnings
+    from lenscal.methods.select import _outer_better
+    finite = np.array([1.0, 2.0, 1.5, 1.2])
+    beyond = np.array([1.0, np.inf, 1.5, 1.2])
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert _outer_better(finite, beyond) and not _outer_better(beyond, finite)
+        assert not _outer_better(beyond, beyond.copy())
+        assert _outer_better(0.5 * finite, finite) and not _outer_better(finite, 0.5 * finite)
+        assert not _outer_better(finite + np.array([0.1, -0.1, 0.1, -0.1]), finite)  # within the margin

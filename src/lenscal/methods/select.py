@@ -676,8 +676,7 @@ def _extrapolation_tie_break(obs, pick, members, n_obs, refine_options, observed
         return pick, 0
     cur = scored[0]  # the simplest, replaced by one that predicts the outer corners better by the margin
     for c in scored[1:]:
-        d = c.outer_sse - cur.outer_sse
-        if d.sum() < -K_SE * sum_se(d):
+        if _outer_better(c.outer_sse, cur.outer_sse):
             cur = c
     if cur is not pick and not _admissible(cur, obs, observed, dense=True):
         cur = pick
@@ -690,6 +689,17 @@ def _extrapolation_tie_break(obs, pick, members, n_obs, refine_options, observed
                  f"{cur.name} ({rms(cur)})" + ("" if cur is pick else f"; cross-validation alone: {pick.name} "
                                                                      f"({rms(pick)})"))
     return cur, n_outer
+
+
+def _outer_better(new, cur) -> bool:
+    """Do the outer-corner energies ``new`` (V',) px^2 beat ``cur`` by the margin? A model that
+    reaches every outer corner beats one that does not (inf: a corner beyond its reach); of two
+    that do not, neither beats the other."""
+    reach_new, reach_cur = bool(np.isfinite(new).all()), bool(np.isfinite(cur).all())
+    if not (reach_new and reach_cur):
+        return reach_new and not reach_cur
+    d = new - cur
+    return bool(d.sum() < -K_SE * sum_se(d))
 
 
 def check_support(obs, rf, family, config) -> str | None:
