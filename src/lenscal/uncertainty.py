@@ -44,8 +44,8 @@ from .estimation.linalg import inv2x2
 from .models import DistortionModel
 
 __all__ = ["GRID", "REGION_GRID", "NOTE", "EXTRAPOLATION_WARN_PX", "image_grid", "inside_polygon", "convex_hull",
-           "theta_covariance", "homography_tangent", "gauge_free_jacobian", "field_covariance", "field_std", "hull_pixels",
-           "field_uncertainty", "unavailable", "summary_line", "extrapolation_warning"]
+           "theta_covariance", "homography_tangent", "gauge_free_jacobian", "field_covariance", "field_std",
+           "hull_pixels", "field_uncertainty", "unavailable", "summary_line", "extrapolation_warning"]
 
 GRID = (33, 25)          # the whole-image grid of the field error
 REGION_GRID = (65, 49)   # the grid whose points inside the training boards' hull make the region

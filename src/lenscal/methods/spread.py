@@ -56,11 +56,11 @@ def model_spread(model, others: dict, image_size, *, corners=None, hull=None) ->
     """The spread of ``others`` (name -> DistortionModel, the members tied with ``model``) about
     ``model``, px of the captured image: per member its ``rms_px`` / ``max_px`` over the whole
     image and ``board_rms_px`` / ``board_max_px`` inside the hull of ``corners`` (distorted px;
-    None without them; ``hull``: that hull when already computed), ``failed``: the image grid's pixels left out (a model fails there: no
-    ray, or the ray beyond the other's reach), ``distortion``: its fitted model (``to_dict``);
-    the same numbers of the farthest member (the
+    None without them; ``hull``: that hull when already computed), ``failed``: the image grid's
+    pixels left out (a model fails there: no ray, or the ray beyond the other's reach),
+    ``distortion``: its fitted model (``to_dict``); the same numbers of the farthest member (the
     largest RMS over the image) at the top, with its name in ``farthest`` (all None, and no
-    members, when none is tied or none could be compared)."""
+    members, when none is tied; all None when none could be compared)."""
     empty = {"farthest": None, "rms_px": None, "max_px": None, "board_rms_px": None, "board_max_px": None,
              "failed": 0, "members": []}
     if not others:
@@ -75,9 +75,9 @@ def model_spread(model, others: dict, image_size, *, corners=None, hull=None) ->
                "failed": 0, "distortion": other.to_dict()}
         for key, q in (("", grid), ("board_", region)):
             d = None if q is None else ray_distances(model, other, q)
+            if key == "":
+                row["failed"] = len(grid) if d is None else int((~np.isfinite(d)).sum())
             if d is not None and np.isfinite(d).any():
-                if key == "":
-                    row["failed"] = int((~np.isfinite(d)).sum())
                 d = d[np.isfinite(d)]
                 row[key + "rms_px"], row[key + "max_px"] = float(np.sqrt(np.mean(d ** 2))), float(d.max())
         rows.append(row)
@@ -119,7 +119,8 @@ def spread_warning(spread) -> str | None:
     inside = spread.get("board_max_px")
     where = ("" if inside is None else f"; inside the boards' hull up to {inside:.2f} px" +
              (": the undistortion beyond it is one model's extrapolation" if inside <= SPREAD_WARN_PX else ""))
+    about = spread.get("about") or "the chosen model"
     return (f"the data do not decide the distortion everywhere: {spread['farthest']} predicts held-out views as "
-            f"well as {spread.get('about') or 'the chosen model'} but puts rays up to {spread['max_px']:.1f} px away from it in the image "
-            f"(RMS {spread['rms_px']:.2f} px){where}; views with the board near the image's corners and edges "
-            f"would decide it")
+            f"well as {about} but puts rays up to {spread['max_px']:.1f} px away from it in the image (RMS "
+            f"{spread['rms_px']:.2f} px){where}; views with the board near the image's corners and edges would "
+            f"decide it")
