@@ -1,4 +1,5 @@
-"""The model spread: how far the models tied with the chosen one undistort from it."""
+"""The model spread: how far from the chosen model the models tied with it put the same ray in the
+image, and the warnings that the data do not decide the distortion beyond the boards."""
 import numpy as np
 import pytest
 
@@ -102,7 +103,7 @@ def test_the_default_calibration_reports_the_spread_of_its_fitted_tied_members()
         assert m["model"] in fitted and not fitted[m["model"]]["chosen"]
         assert model_from_dict(m["distortion"]).name == fitted[m["model"]]["family"]
         assert m["board_rms_px"] < m["rms_px"]  # the boards decide the distortion better than the corners
-    warned = any("do not decide the distortion" in w for w in calib.diagnostics.get("warnings", []))
+    warned = any("predicts held-out views as well" in w for w in calib.diagnostics.get("warnings", []))
     assert warned == (spread["rms_px"] > SPREAD_WARN_PX)
 
 
