@@ -163,3 +163,16 @@ def test_outer_corner_comparison_with_a_corner_beyond_a_models_reach():
         assert not _outer_better(beyond, beyond.copy())
         assert _outer_better(0.5 * finite, finite) and not _outer_better(finite, 0.5 * finite)
         assert not _outer_better(finite + np.array([0.1, -0.1, 0.1, -0.1]), finite)  # within the margin
+
+
+def test_no_numpy_warning_leaks_from_the_wide_lens_tie_break():
+    """Simulated fisheye σ 0.1 seed 2: a tied member cannot reach some outer corners (inf energy);
+    the tie-break compared them by subtraction and numpy warned (inf - inf) out of calibrate."""
+    import warnings
+    obs = lenscal.simulate("fisheye", 0.1, rng=2).train
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        calib = lenscal.calibrate(obs)
+    rows = [r for r in calib.diagnostics["model_selection"]["candidates"] if r.get("extrapolation_rms_px") is not None]
+    assert any(r["extrapolation_rms_px"] == float("inf") for r in rows)  # the case this test is about
+    assert all(r["extrapolation_rms_px"] < float("inf") for r in rows if r["chosen"])
