@@ -554,5 +554,6 @@ def test_model_section_shows_the_model_spread(page, calib):
     text = html.unescape(page)
     if spread["members"]:
         assert "tied model" in text and all(m["model"] in text for m in spread["members"])
+        assert 'alt="model spread"' in page  # the map of the farthest member
     else:
         assert "no other model fitted in full predicts held-out views" in text

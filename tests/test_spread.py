@@ -6,7 +6,7 @@ import pytest
 import lenscal
 from lenscal.cli.common import selection_lines
 from lenscal.evaluation.field import field_error
-from lenscal.methods.spread import SPREAD_WARN_PX, model_spread, spread_line, spread_warning
+from lenscal.methods.spread import SPREAD_WARN_PX, model_spread, ray_distances, spread_line, spread_warning
 from lenscal.estimation.pinhole import apply_homography, fit_homography
 from lenscal.models import make_model, model_from_dict
 from lenscal.uncertainty import GRID, image_grid
@@ -105,6 +105,18 @@ def test_the_default_calibration_reports_the_spread_of_its_fitted_tied_members()
         assert m["board_rms_px"] < m["rms_px"]  # the boards decide the distortion better than the corners
     warned = any("predicts held-out views as well" in w for w in calib.diagnostics.get("warnings", []))
     assert warned == (spread["rms_px"] > SPREAD_WARN_PX)
+    # the report's map: the farthest member gauged inside the boards' hull, so there they agree
+    pytest.importorskip("matplotlib")
+    from lenscal.report.figures import _spread_map_html
+    from lenscal.uncertainty import convex_hull, hull_pixels
+    assert 'alt="model spread"' in _spread_map_html(calib.distortion, obs.image_size, obs, spread)
+    far = next(m for m in spread["members"] if m["model"] == spread["farthest"])
+    chosen = getattr(calib.distortion, "base_model", calib.distortion)  # the parametric choice under a field
+    region = hull_pixels(obs.image_size, convex_hull(obs.corners().reshape(-1, 2)), GRID)
+    d = ray_distances(chosen, model_from_dict(far["distortion"]), image_grid(obs.image_size, *GRID), gauge=region)
+    inside = ray_distances(chosen, model_from_dict(far["distortion"]), region)
+    assert np.nanmax(inside) == pytest.approx(far["board_max_px"], rel=1e-6)  # the table's hull numbers
+    assert np.nanmax(d) > far["max_px"]  # gauged on the hull, the image corners part further
 
 
 def test_a_circular_fisheye_seen_only_near_its_centre_is_warned_about(shared_data):

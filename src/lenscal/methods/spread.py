@@ -34,16 +34,22 @@ __all__ = ["SPREAD_WARN_PX", "ray_distances", "model_spread", "spread_line", "sp
 SPREAD_WARN_PX = EXTRAPOLATION_WARN_PX  # px: tied models this far apart in RMS over the image -> a warning
 
 
-def ray_distances(model, other, q):
+def ray_distances(model, other, q, gauge=None):
     """(N,) px of the captured image: ``|D_other(A(U_model(q))) - q|``, ``A`` the least-squares
-    homography of ``U_model(q)`` onto ``U_other(q)``; NaN where either model fails; None when
-    fewer than 8 points are left."""
+    homography of ``U_model`` onto ``U_other`` over the pixels ``gauge`` (M, 2; default ``q``);
+    NaN where either model fails; None when fewer than 8 points are left (of ``q`` or the gauge)."""
     a, b = model.undistort(q), other.undistort(q)
     ok = np.isfinite(a).all(1) & np.isfinite(b).all(1)
-    if ok.sum() < 8:
+    if gauge is None:
+        ga, gb = a[ok], b[ok]
+    else:
+        ga, gb = model.undistort(gauge), other.undistort(gauge)
+        g_ok = np.isfinite(ga).all(1) & np.isfinite(gb).all(1)
+        ga, gb = ga[g_ok], gb[g_ok]
+    if ok.sum() < 8 or len(ga) < 8:
         return None
     try:
-        A = fit_homography(a[ok], b[ok])
+        A = fit_homography(ga, gb)
     except EstimationError:
         return None
     d = np.full(len(q), np.nan)

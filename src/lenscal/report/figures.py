@@ -327,10 +327,10 @@ def _fig_map(size, q, val, title, label, shape, cmap="viridis"):
     return fig
 
 
-def _fig_field_std(size, q, std, shape, hull):
-    """The predicted std px of each pixel's undistorted position (up to a homography), with the
-    training boards' hull (None: not drawn)."""
-    fig = _fig_map(size, q, std, "field uncertainty (noise only), px", "px", shape, "magma_r")
+def _fig_field_std(size, q, std, shape, hull, title="field uncertainty (noise only), px"):
+    """A map px over the image with contours (by default the predicted std of each pixel's
+    undistorted position, up to a homography) and the training boards' hull (None: not drawn)."""
+    fig = _fig_map(size, q, std, title, "px", shape, "magma_r")
     ax = fig.axes[0]
     ok = np.isfinite(std)
     if ok.sum() > 3 and np.nanmax(std) > np.nanmin(std):
@@ -344,6 +344,38 @@ def _fig_field_std(size, q, std, shape, hull):
         ax.plot(hh[:, 0], hh[:, 1], "-", color="#00a000", lw=1.6, label="training boards' hull")
         ax.legend(loc="lower right", fontsize=8, framealpha=0.8)
     return fig
+
+
+def _spread_map_html(model, size, obs, spread):
+    """The figure (HTML) of the farthest tied member's distance from the parametric choice
+    (``model``, or its base under a residual field) over the image, px of the captured image
+    (:func:`lenscal.methods.spread.ray_distances`, the homography fitted inside the boards' hull:
+    the table's whole-image numbers fit it over the whole image), with the hull; "" when it cannot
+    be drawn."""
+    from ..errors import EstimationError, InputError
+    from ..evaluation import image_grid, training_region
+    from ..methods.spread import ray_distances
+    from ..models import SplineModel, model_from_dict
+    from ..uncertainty import hull_pixels
+    far = next((r for r in spread["members"] if r["model"] == spread.get("farthest")), None)
+    if far is None or not far.get("distortion"):
+        return ""
+    chosen = model.base_model if isinstance(model, SplineModel) else model
+    nx = 65
+    ny = max(5, int(round(nx * size[1] / size[0])))
+    q = image_grid(size, nx, ny)
+    try:
+        hull = training_region(obs)
+        d = ray_distances(chosen, model_from_dict(far["distortion"]), q, gauge=hull_pixels(size, hull))
+    except (InputError, EstimationError):
+        return ""
+    if d is None:
+        return ""
+    about = spread.get("about") or "the chosen model"
+    return _fig_html(_fig_field_std(size, q, d, (ny, nx), hull, title=f"model spread: {far['model']}, px"),
+                     "model spread", f"Where {_esc(far['model'])} puts each pixel's ray, px from where "
+                     f"{_esc(about)} puts it, after the homography that best matches the two inside the "
+                     "training boards' hull (green): they agree where the boards were and part beyond.")
 
 
 def _fig_truth_field(calib, truth, size):

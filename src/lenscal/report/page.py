@@ -18,6 +18,7 @@ from ..observations import Observations
 from .analysis import (_cells, _check_inputs, _corner_effects, _exaggeration, _get, _has_K, _image_paths, _meaning,
                        _metrics, _residuals, _rms, _safe, _stack, _stride, _uncertainty, _view_for_path)
 from .figures import (_TEST_COLOUR, _TRAIN_COLOUR, _fig_corr, _fig_coverage, _fig_distortion, _fig_field_std,
+                      _spread_map_html,
                       _fig_html, _fig_image_pair, _fig_map, _fig_residual_views, _fig_residuals_overall, _fig_truth_field,
                       _fig_view_bars)
 from .markup import _esc, _f, _isnum, _note, _ordinal, _table
@@ -704,7 +705,9 @@ def _section_model(c):
                       [[_esc(r["model"]), _f(r.get("rms_px"), ".3g"), _f(r.get("max_px"), ".3g"),
                         _f(r.get("board_rms_px"), ".3g"), _f(r.get("board_max_px"), ".3g")]
                        for r in spread["members"]], left=(0,))
+        out += _spread_map_html(c.model, c.size, c.obs, spread)
     return out
+
 
 
 def _section_exports(c, conversions=None):
