@@ -10,7 +10,7 @@ from ..errors import InputError
 from ..estimation.pinhole import apply_homography, project
 from ..models import DistortionModel
 from ..observations import Observations
-from ..uncertainty import convex_hull, image_grid, inside_polygon
+from ..uncertainty import convex_hull, hull_pixels, image_grid, inside_polygon
 from .truth import as_truth, check_calibration, check_compatible, size_label
 
 __all__ = ["image_grid", "field_error", "field_errors", "training_region", "inside_polygon", "best_homography",
@@ -115,13 +115,11 @@ def field_errors(calib, truth, *, train=None, nx=33, ny=25, region_nx=65, region
             hull = training_region(corners)
         except InputError:
             hull = None
-        if hull is not None:
-            grid = image_grid(cal.image_size, region_nx, region_ny)
-            pts = grid[inside_polygon(grid, hull)]
-            if len(pts) >= 8:
-                fr = field_error(cal.distortion, t["distortion"], cal.image_size, points=pts)
-                region = {"rms_px": fr["rms"], "max_px": fr["max"], "points": len(pts) - fr["failed"],
-                          "failed": fr["failed"], "source": source,
-                          "area_fraction": float(len(pts) / len(grid))}
+        pts = hull_pixels(cal.image_size, hull, (region_nx, region_ny))
+        if pts is not None:
+            fr = field_error(cal.distortion, t["distortion"], cal.image_size, points=pts)
+            region = {"rms_px": fr["rms"], "max_px": fr["max"], "points": len(pts) - fr["failed"],
+                      "failed": fr["failed"], "source": source,
+                      "area_fraction": float(len(pts) / (region_nx * region_ny))}
     out["train_region"] = region
     return out

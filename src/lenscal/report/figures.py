@@ -327,6 +327,14 @@ def _fig_map(size, q, val, title, label, shape, cmap="viridis"):
     return fig
 
 
+def _map_grid(size, nx):
+    """The pixels ((nx * ny), 2) of a map over the image, ``nx`` columns and rows in the image's
+    aspect (at least 5), with its shape ``(ny, nx)``."""
+    from ..evaluation import image_grid
+    ny = max(5, int(round(nx * size[1] / size[0])))
+    return image_grid(size, nx, ny), (ny, nx)
+
+
 def _fig_field_std(size, q, std, shape, hull, title="field uncertainty (noise only), px"):
     """A map px over the image with contours (by default the predicted std of each pixel's
     undistorted position, up to a homography) and the training boards' hull (None: not drawn)."""
@@ -353,7 +361,7 @@ def _spread_map_html(model, size, obs, spread):
     the table's whole-image numbers fit it over the whole image), with the hull; "" when it cannot
     be drawn."""
     from ..errors import EstimationError, InputError
-    from ..evaluation import image_grid, training_region
+    from ..evaluation import training_region
     from ..methods.spread import ray_distances
     from ..models import SplineModel, model_from_dict
     from ..uncertainty import hull_pixels
@@ -361,9 +369,7 @@ def _spread_map_html(model, size, obs, spread):
     if far is None or not far.get("distortion"):
         return ""
     chosen = model.base_model if isinstance(model, SplineModel) else model
-    nx = 65
-    ny = max(5, int(round(nx * size[1] / size[0])))
-    q = image_grid(size, nx, ny)
+    q, shape = _map_grid(size, 65)
     try:
         hull = training_region(obs)
         d = ray_distances(chosen, model_from_dict(far["distortion"]), q, gauge=hull_pixels(size, hull))
@@ -372,7 +378,7 @@ def _spread_map_html(model, size, obs, spread):
     if d is None:
         return ""
     about = spread.get("about") or "the chosen model"
-    return _fig_html(_fig_field_std(size, q, d, (ny, nx), hull, title=f"model spread: {far['model']}, px"),
+    return _fig_html(_fig_field_std(size, q, d, shape, hull, title=f"model spread: {far['model']}, px"),
                      "model spread", f"Where {_esc(far['model'])} puts each pixel's ray, px from where "
                      f"{_esc(about)} puts it, after the homography that best matches the two inside the "
                      "training boards' hull (green): they agree where the boards were and part beyond.")
@@ -380,11 +386,8 @@ def _spread_map_html(model, size, obs, spread):
 
 def _fig_truth_field(calib, truth, size):
     from ..evaluation import field_error
-    nx = 33
-    ny = max(5, int(round(nx * size[1] / size[0])))
+    q, (ny, nx) = _map_grid(size, 33)
     fe = field_error(calib.distortion, truth["distortion"], size, nx=nx, ny=ny)
-    from ..evaluation import image_grid
-    q = image_grid(size, nx, ny)
     r = fe["residual"]
     d = np.hypot(r[:, 0], r[:, 1])
     fig = _fig_map(size, q, d, "residual field vs truth (after the best homography)", "px", (ny, nx), "magma_r")

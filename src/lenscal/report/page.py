@@ -18,7 +18,7 @@ from ..observations import Observations
 from .analysis import (_cells, _check_inputs, _corner_effects, _exaggeration, _get, _has_K, _image_paths, _meaning,
                        _metrics, _residuals, _rms, _safe, _stack, _stride, _uncertainty, _view_for_path)
 from .figures import (_TEST_COLOUR, _TRAIN_COLOUR, _fig_corr, _fig_coverage, _fig_distortion, _fig_field_std,
-                      _spread_map_html,
+                      _map_grid, _spread_map_html,
                       _fig_html, _fig_image_pair, _fig_map, _fig_residual_views, _fig_residuals_overall, _fig_truth_field,
                       _fig_view_bars)
 from .markup import _esc, _f, _isnum, _note, _ordinal, _table
@@ -282,9 +282,7 @@ def _section_uncertainty(c):
         why = str(fu["unavailable"])
     std = None
     if isinstance(fu, dict) and _isnum(fu.get("rms_px")):
-        nx = 65
-        ny = max(5, int(round(nx * c.size[1] / c.size[0])))
-        q = image_grid(c.size, nx, ny)
+        q, (ny, nx) = _map_grid(c.size, 65)
         try:
             std = c.calib.field_std(q, gauge=image_grid(c.size, *GRID))
         except (InputError, ValueError, np.linalg.LinAlgError) as e:
@@ -751,10 +749,7 @@ def _section_exports(c, conversions=None):
         c.warnings.append(f"the OpenCV export differs from this model by up to {best:.2g} px where the boards were; "
                           "use the lenscal model where that matters")
     if not conv.exact:
-        from ..evaluation import image_grid
-        nx = 81
-        ny = max(5, int(round(nx * size[1] / size[0])))
-        q = image_grid(size, nx, ny)
+        q, (ny, nx) = _map_grid(size, 81)
         e = np.hypot(*(conv.model.forward(calib.undistort(q)) - q).T)
         out += _fig_html(_fig_map(size, q, np.minimum(e, 10 * max(best, 1e-3)), f"{conv.label} export: error", "px",
                                   (ny, nx), "magma_r"), "conversion error map",
