@@ -43,8 +43,8 @@ from .errors import InputError
 from .estimation.linalg import inv2x2
 from .models import DistortionModel
 
-__all__ = ["GRID", "REGION_GRID", "NOTE", "EXTRAPOLATION_WARN_PX", "image_grid", "inside_polygon", "convex_hull",
-           "theta_covariance", "homography_tangent", "gauge_free_jacobian", "field_covariance", "field_std",
+__all__ = ["GRID", "REGION_GRID", "NOTE", "EXTRAPOLATION_WARN_PX", "MORE_VIEWS", "image_grid", "inside_polygon",
+           "convex_hull", "theta_covariance", "homography_tangent", "gauge_free_jacobian", "field_covariance", "field_std",
            "hull_pixels", "field_uncertainty", "unavailable", "summary_line", "extrapolation_warning"]
 
 GRID = (33, 25)          # the whole-image grid of the field error
@@ -54,6 +54,7 @@ NOTE = "covers noise, not model error"
 # the noise, or among the models the data cannot tell apart) -> a warning that the distortion
 # beyond the boards is not decided by the data
 EXTRAPOLATION_WARN_PX = 1.0
+MORE_VIEWS = "views with the board near the image's corners and edges would decide it"  # both warnings' advice
 
 
 def image_grid(image_size, nx=33, ny=25) -> np.ndarray:
@@ -254,4 +255,4 @@ def extrapolation_warning(fu) -> str | None:
     board = f"; inside the boards' hull {board:.3f} px, ideal px" if isinstance(board, (int, float)) else ""
     return (f"the data do not decide the distortion beyond the boards: by the noise alone, where a ray lands in "
             f"the image is uncertain by {cap:.1f} px RMS over the image (max {fu['captured_max_px']:.0f} px{board}); "
-            f"views with the board near the image's corners and edges would decide it")
+            f"{MORE_VIEWS}")

@@ -27,7 +27,7 @@ import numpy as np
 
 from ..errors import EstimationError
 from ..estimation.pinhole import apply_homography, fit_homography
-from ..uncertainty import EXTRAPOLATION_WARN_PX, GRID, convex_hull, hull_pixels, image_grid
+from ..uncertainty import EXTRAPOLATION_WARN_PX, GRID, MORE_VIEWS, convex_hull, hull_pixels, image_grid
 
 __all__ = ["SPREAD_WARN_PX", "ray_distances", "model_spread", "spread_line", "spread_warning"]
 
@@ -128,5 +128,4 @@ def spread_warning(spread) -> str | None:
     about = spread.get("about") or "the chosen model"
     return (f"the data do not decide the distortion everywhere: {spread['farthest']} predicts held-out views as "
             f"well as {about} but puts rays up to {spread['max_px']:.1f} px away from it in the image (RMS "
-            f"{spread['rms_px']:.2f} px){where}; views with the board near the image's corners and edges would "
-            f"decide it")
+            f"{spread['rms_px']:.2f} px){where}; {MORE_VIEWS}")
