@@ -3,7 +3,8 @@
     python benchmarks/bench_exports.py [--data ../shared/data] [--only NAME ...]
 
 For every ``DATA/*/corners.*.json``: the default calibration (model chosen from the data), then
-every OpenCV model the formats can carry (5, 8 rational, 12 rational + thin prism, cv2.fisheye)
+every OpenCV model the formats can carry (5, 8 rational, 12 rational + thin prism, 14 + tilt,
+cv2.fisheye)
 fitted to it over the boards' hull and over the whole image (:func:`lenscal.export.convert_to_opencv`;
 the better fit of each is shown) and the one each format writes by default
 (:func:`lenscal.export.best_conversion`). Printed per data set and candidate: the distorted-image

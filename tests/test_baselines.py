@@ -71,11 +71,13 @@ def test_fccm_accuracy_on_the_paper_simulation(sim_soft, fccm_soft):
     assert r["nce_truth"]["mean"] < 0.1
 
 
-@pytest.mark.parametrize("variant,n", [("k3", 5), ("rational", 8), ("thin_prism", 12)])
+@pytest.mark.parametrize("variant,n", [("k3", 5), ("rational", 8), ("thin_prism", 12), ("tilted", 14)])
 def test_fccm_variants(sim_soft, variant, n):
     c = fccm(sim_soft.train, variant=variant, max_iter=100)
     assert c.distortion.config["n"] == n and c.options["variant"] == variant
     assert c.diagnostics["rms_px"] < 0.3
+    # lenscal's OpenCVModel reprojects exactly as OpenCV did (the tilt included)
+    assert abs(c.diagnostics["rms_px_lenscal"] - c.diagnostics["rms_px"]) < 1e-6
     if variant == "thin_prism":
         assert np.all(c.distortion.coeffs[5:8] == 0)  # k4..k6 stay 0 without the rational model
 

@@ -122,6 +122,30 @@ def test_opencv_model_exports_exactly():
     assert not conv_off.exact and conv_off.max_px > 0
 
 
+def test_a_tilted_sensor_is_carried_by_the_14_coefficient_model():
+    """A lens with a tilted sensor (OpenCV's tilted model, tauY = 3 deg) whose distortion lenscal
+    holds about another centre: 12 coefficients cannot carry the tilt, 14 can, and the export
+    picks 14 and writes it so that cv2 reads the 14 coefficients back."""
+    tilted = OpenCVModel([-0.28, 0.09, 0.0, 0.0, 0.0, 0, 0, 0, 0, 0, 0, 0, 0.01, np.deg2rad(3.0)],
+                         centre=(320.0, 240.0), scale=(750.0, 750.0), n=14)
+    exact = _calib(tilted)
+    conv = convert_to_opencv(exact)
+    assert conv.exact and conv.n == 14 and "tauX tauY" in export_opencv(exact)
+    # the same lens on K's focal lengths scaled by 1.002: no longer exact, so fitted
+    K = K750.copy()
+    K[0, 0] = K[1, 1] = 751.5
+    c = _calib(tilted, K=K)
+    c12, c14 = convert_to_opencv(c, coefficients=12), convert_to_opencv(c, coefficients=14)
+    assert not c14.exact and c14.fit["tilt_kept"]
+    assert c14.max_px < 0.05 < c12.max_px and c14.rms_px < 0.2 * c12.rms_px
+    assert abs(c14.coefficients[13] - np.deg2rad(3.0)) < 2e-3
+    chosen, table = best_conversion(c, "opencv")
+    assert chosen.n == 14 and table[12].max_px > chosen.max_px
+    fs = _read_fs(export_opencv(c, conversion=chosen))
+    np.testing.assert_array_equal(fs.getNode("distortion_coefficients").mat().ravel(), chosen.coefficients)
+    assert best_conversion(c, "ros")[0].n in (5, 8, "fisheye")  # ROS has no tilt
+
+
 # --------------------------------------------------------------------------- formats
 def test_opencv_yaml_is_readable_by_cv2_filestorage(soft):
     calib, conv = soft
@@ -277,7 +301,8 @@ def test_best_conversion_prefers_the_faithful_model_that_strays_least_outside_th
     soft = soft[0]
     # 12 coefficients fit the boards best but explode outside them: the faithful 5 is written
     table = {5: _fake_conversion(5, 0.05, 0.24, 4.8), 8: _fake_conversion(8, 0.05, 0.24, 4.8),
-             12: _fake_conversion(12, 0.03, 0.11, 250.0, unsolved=2000), "fisheye": "no fit"}
+             12: _fake_conversion(12, 0.03, 0.11, 250.0, unsolved=2000),
+             14: _fake_conversion(14, 0.03, 0.11, 260.0, unsolved=2100), "fisheye": "no fit"}
     chosen, _ = best_conversion(soft, "opencv", conversions=table)
     assert chosen is table[5]
     # fewest unsolved pixels first, then the lowest whole-image RMS
@@ -285,5 +310,8 @@ def test_best_conversion_prefers_the_faithful_model_that_strays_least_outside_th
     assert best_conversion(soft, "opencv", conversions=table)[0] is table[8]
     # no faithful candidate: the best inside the hull
     table = {5: _fake_conversion(5, 2.3, 7.6, 4.6), 8: _fake_conversion(8, 2.3, 7.6, 4.6),
-             12: _fake_conversion(12, 0.38, 1.1, 1.9), "fisheye": _fake_conversion(5, 2.4, 6.9, 4.5)}
-    assert best_conversion(soft, "opencv", conversions=table)[0] is table[12]
+             12: _fake_conversion(12, 0.38, 1.1, 1.9), 14: _fake_conversion(14, 0.37, 1.0, 1.9),
+             "fisheye": _fake_conversion(5, 2.4, 6.9, 4.5)}
+    assert best_conversion(soft, "opencv", conversions=table)[0] is table[12]  # the tilt within 5 %: the simpler
+    table[14] = _fake_conversion(14, 0.2, 0.7, 1.9)
+    assert best_conversion(soft, "opencv", conversions=table)[0] is table[14]

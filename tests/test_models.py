@@ -25,6 +25,8 @@ CV_DIST = {
         0.16344742989549432, 0.01, -0.002, 0.0005],
     12: [-0.28088116148372966, 0.025172448309350542, 0.0012165704206999598, -0.00013548579033167719,
          0.16344742989549432, 0.01, -0.002, 0.0005, 1e-3, -5e-4, 8e-4, -2e-4],
+    14: [-0.28088116148372966, 0.025172448309350542, 0.0012165704206999598, -0.00013548579033167719,
+         0.16344742989549432, 0.01, -0.002, 0.0005, 1e-3, -5e-4, 8e-4, -2e-4, 0.02, -0.035],  # tilted ~1-2 deg
 }
 # A strong wide-angle lens in the rational model's undistort direction on scale 400 (the
 # half-diagonal of 640x480): the corner is pushed out by ~30% (division-like, b1 = -0.25).
@@ -42,7 +44,7 @@ FISHEYE_COEFFS = dict({"m": FISHEYE_M, "p1": -0.002, "p2": 0.001},
 POLY_CONFIGS = [dict(radial=r, tangential=t, prism=p) for r in (1, 2, 3, 4)
                 for t, p in ((False, False), (True, False), (True, True), (False, True))] + [
     dict(radial=r, tangential=t, prism=t) for r in (5, 6) for t in (False, True)]
-OPENCV_CONFIGS = [dict(n=n) for n in (4, 5, 8, 12)]
+OPENCV_CONFIGS = [dict(n=n) for n in (4, 5, 8, 12, 14)]
 RATIONAL_CONFIGS = [dict(num=0, den=1, tangential=False, prism=False), dict(num=1, den=2, tangential=True, prism=False),
                     dict(num=2, den=2, tangential=True, prism=True), dict(num=3, den=3, tangential=True, prism=True),
                     dict(num=0, den=3, tangential=False, prism=True), dict(num=2, den=0, tangential=True, prism=False)]
@@ -166,9 +168,9 @@ def test_make_model_unknown_name_or_option():
     ("polynomial", dict(radial=True), "`radial` must be an integer 0..6"),
     ("polynomial", dict(tangential=1), "`tangential` must be true or false, got 1"),
     ("polynomial", dict(prism="yes"), "`prism` must be true or false"),
-    ("opencv", dict(n=6), "`n` of the opencv model must be 4, 5, 8 or 12, got 6"),
-    ("opencv", dict(n=14), "must be 4, 5, 8 or 12"),
-    ("opencv", dict(n=True), "must be 4, 5, 8 or 12"),
+    ("opencv", dict(n=6), "`n` of the opencv model must be 4, 5, 8, 12 or 14, got 6"),
+    ("opencv", dict(n=13), "must be 4, 5, 8, 12 or 14"),
+    ("opencv", dict(n=True), "must be 4, 5, 8, 12 or 14"),
 ])
 def test_bad_option_values(name, config, match):
     with pytest.raises(InputError, match=match):
@@ -399,7 +401,7 @@ def _cv_project(model, q_ideal):
     return out[:, 0, :], K
 
 
-@pytest.mark.parametrize("n", [4, 5, 8, 12])
+@pytest.mark.parametrize("n", [4, 5, 8, 12, 14])
 def test_opencv_matches_project_points(n):
     m = realistic("opencv", dict(n=n))
     assert m.opencv_vector().tolist() == CV_DIST[n]
@@ -408,21 +410,21 @@ def test_opencv_matches_project_points(n):
     np.testing.assert_allclose(m.distort(q), cv_q, rtol=0, atol=1e-9)
 
 
-@pytest.mark.parametrize("n", [4, 5, 8, 12])
+@pytest.mark.parametrize("n", [4, 5, 8, 12, 14])
 def test_opencv_each_coefficient_matches_project_points(n):
     """One coefficient at a time, with a visible effect, so a swapped or misplaced term is caught."""
     base = OpenCVModel(centre=(330.0, 250.0), scale=(520.0, 515.0), n=n)
     q = random_points((640, 480), 100, seed=7)
     for k, name in enumerate(base.param_names):
         c = np.zeros(n)
-        c[k] = 0.05 if name[0] in "ks" else 0.01
+        c[k] = 0.05 if name[0] in "kst" else 0.01
         m = base.with_coeffs(c)
         cv_q, _ = _cv_project(m, q)
         assert np.max(np.abs(m.distort(q) - q)) > 0.05, name
         np.testing.assert_allclose(m.distort(q), cv_q, rtol=0, atol=1e-9, err_msg=name)
 
 
-@pytest.mark.parametrize("n", [4, 5, 8, 12])
+@pytest.mark.parametrize("n", [4, 5, 8, 12, 14])
 def test_opencv_matches_undistort_points_iterated(n):
     m = realistic("opencv", dict(n=n))
     q = np.r_[random_points((640, 480), 300, seed=10 + n), image_grid((640, 480), 64.0)]

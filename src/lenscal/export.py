@@ -3,7 +3,7 @@
 The paper's polynomial model is not OpenCV's: it is closed form in the other direction
 (distorted -> ideal) and has its own distortion centre, while OpenCV's Brown-Conrady model maps
 ideal -> distorted about the principal point. Exporting to OpenCV or ROS therefore *fits* the
-closest OpenCV model (``k1 k2 p1 p2 k3`` by default, or the 8 rational coefficients), with the
+closest OpenCV model (5, 8, 12 or 14 coefficients, or ``cv2.fisheye``'s 4), with the
 calibration's camera matrix ``K`` kept, and reports how far it is from ours — never a silent
 approximation:
 
@@ -38,7 +38,7 @@ __all__ = ["OpenCVConversion", "convert_to_opencv", "best_conversion", "boards_r
            "export_json", "write_export", "EXPORT_FORMATS", "EXPORT_CANDIDATES", "ROS_MODELS"]
 
 EXPORT_FORMATS = ("opencv", "ros", "json")
-_N_OPENCV = (4, 5, 8, 12)
+_N_OPENCV = (4, 5, 8, 12, 14)
 _WARN_PX = 0.1  # a conversion worse than this gets a WARNING line in the exported file
 FAITHFUL_RMS_PX = 0.1  # an export reproduces the model inside the boards' hull to this RMS ...
 FAITHFUL_MAX_PX = 0.5  # ... and this maximum (px, distorted image)
@@ -87,7 +87,7 @@ class OpenCVConversion:
 
     @property
     def n(self):
-        """The OpenCV model's coefficient count (4, 5, 8, 12), or "fisheye"."""
+        """The OpenCV model's coefficient count (4, 5, 8, 12, 14), or "fisheye"."""
         return "fisheye" if self.kind == "fisheye" else self.model.config["n"]
 
     @property
@@ -251,8 +251,8 @@ def convert_to_opencv(calib: Calibration, *, coefficients=None, grid_step=8.0, m
                       region="auto") -> OpenCVConversion:
     """The OpenCV model closest to ``calib.distortion``, with K kept, and its conversion error.
 
-    ``coefficients``: 4, 5 (k1 k2 p1 p2 k3), 8 (+ k4 k5 k6, rational), 12 (+ thin prism s1..s4) or
-    "fisheye" (``cv2.fisheye``'s 4 coefficients); None = the model's own count when it already is an
+    ``coefficients``: 4, 5 (k1 k2 p1 p2 k3), 8 (+ k4 k5 k6, rational), 12 (+ thin prism s1..s4),
+    14 (+ the sensor's tilt tauX tauY: ``cv2.CALIB_TILTED_MODEL``) or "fisheye" (``cv2.fisheye``'s 4 coefficients); None = the model's own count when it already is an
     OpenCV model, else 5 (:func:`best_conversion` chooses instead). ``region``: where the fit
     matters: "boards" (the training boards' hull, :func:`boards_region`: what lenscal's model was
     fitted on), "image" (the whole image), "auto" (the boards when the calibration holds poses,
@@ -266,6 +266,8 @@ def convert_to_opencv(calib: Calibration, *, coefficients=None, grid_step=8.0, m
     duplicates the numerator's terms): LM buys a slightly lower RMS with huge, cancelling
     coefficients and sometimes a *larger* worst case or a pole. So the rational fit is kept only if
     it lowers the region's maximum error by at least 10% over the best model with k4 = k5 = k6 = 0.
+    The tilted model (14) starts from the 12-coefficient fit with zero tilt; LM over all 14 is
+    kept when it lowers the region's maximum error.
     """
     # poles, the fisheye's edge and unsolvable pixels are handled as non-finite values (left out and
     # counted), never as numpy warnings reaching the user
@@ -297,7 +299,7 @@ def _convert(calib, coefficients, grid_step, max_iter, region, shared) -> OpenCV
             m = KannalaBrandtModel(src.coeffs, centre=centre, scale=scale)
             exact = True
         else:
-            full = np.zeros(12)
+            full = np.zeros(14)
             full[: src.config["n"]] = src.coeffs
             exact = not np.any(full[n:])
             m = OpenCVModel(full[:n], centre=centre, scale=scale, n=n)
@@ -319,31 +321,13 @@ def _convert(calib, coefficients, grid_step, max_iter, region, shared) -> OpenCV
     if ok.sum() < 2 * n_coef:
         raise EstimationError("the calibration's model cannot undistort enough of the image to fit an OpenCV model")
     q_d, q_p = q_d[ok], q_p[ok]
-    template = _template(n, centre, scale)
-    lin = fit_closed_form(q_d, q_p, template)
     if n != "fisheye" and n > 5:
-        # at zero coefficients the k4..k6 columns are minus the k1, k2, k3 ones: fold them in, which
-        # gives the exact least-squares model with k4 = k5 = k6 = 0
-        c = np.array(lin.coeffs)
-        c[[0, 1, 4]] -= c[[5, 6, 7]]
-        c[5:8] = 0.0
-        lin = lin.with_coeffs(c)
-        fit_lin = {"success": True, "status": "linear", "iterations": 0,
-                   "message": "linear least squares with k4 = k5 = k6 = 0 (exact optimum of that model)"}
-        m, res = fit_pairs(q_d, q_p, lin, fix_centre=True, max_iter=max_iter)
-        fit_lm = {"success": bool(res.success), "status": res.status, "iterations": int(res.nit),
-                  "message": res.message}
-        errs = []
-        for mm in (lin, m):
-            e = np.hypot(*(mm.forward(q_p) - q_d).T)
-            errs.append(float(e.max()) if e.size and np.all(np.isfinite(e)) else np.inf)
-        if errs[1] <= 0.9 * errs[0]:
-            fit, chosen = dict(fit_lm, start="linear (k4..k6 = 0), then LM", rational_kept=True,
-                               max_px_without_rational=errs[0]), m
-        else:
-            fit, chosen = dict(fit_lin, start="linear", rational_kept=False, max_px_with_rational=errs[1]), lin
+        chosen, fit = _fit_rational(q_d, q_p, OpenCVModel(None, centre=centre, scale=scale, n=min(n, 12)), max_iter)
+        if n == 14:
+            chosen, fit = _fit_tilt(q_d, q_p, chosen, fit, max_iter)
     else:
-        chosen, res = fit_pairs(q_d, q_p, lin, fix_centre=True, max_iter=max_iter)
+        template = _template(n, centre, scale)
+        chosen, res = fit_pairs(q_d, q_p, fit_closed_form(q_d, q_p, template), fix_centre=True, max_iter=max_iter)
         fit = {"success": bool(res.success), "status": res.status, "iterations": int(res.nit),
                "message": res.message, "start": "linear"}
     d = np.hypot(*(chosen.forward(q_p) - q_d).T)
@@ -353,13 +337,53 @@ def _convert(calib, coefficients, grid_step, max_iter, region, shared) -> OpenCV
                             e["unsolved"], fit, e["board_rms"], e["board_max"], e["board_pixels"], fit_region)
 
 
-EXPORT_CANDIDATES = {"opencv": (5, 8, 12, "fisheye"), "ros": (5, 8, "fisheye")}
+def _max_error(m, q_d, q_p):
+    e = np.hypot(*(m.forward(q_p) - q_d).T)
+    return float(e.max()) if e.size and np.all(np.isfinite(e)) else np.inf
+
+
+def _fit_rational(q_d, q_p, template, max_iter):
+    """The 8 or 12-coefficient fit of :func:`convert_to_opencv` (its docstring says why the LM's
+    rational terms are kept only when they lower the maximum error by 10 %): (model, fit dict)."""
+    lin = fit_closed_form(q_d, q_p, template)
+    # at zero coefficients the k4..k6 columns are minus the k1, k2, k3 ones: fold them in, which
+    # gives the exact least-squares model with k4 = k5 = k6 = 0
+    c = np.array(lin.coeffs)
+    c[[0, 1, 4]] -= c[[5, 6, 7]]
+    c[5:8] = 0.0
+    lin = lin.with_coeffs(c)
+    m, res = fit_pairs(q_d, q_p, lin, fix_centre=True, max_iter=max_iter)
+    fit_lm = {"success": bool(res.success), "status": res.status, "iterations": int(res.nit), "message": res.message}
+    errs = [_max_error(mm, q_d, q_p) for mm in (lin, m)]
+    if errs[1] <= 0.9 * errs[0]:
+        return m, dict(fit_lm, start="linear (k4..k6 = 0), then LM", rational_kept=True,
+                       max_px_without_rational=errs[0])
+    return lin, {"success": True, "status": "linear", "iterations": 0, "start": "linear", "rational_kept": False,
+                 "message": "linear least squares with k4 = k5 = k6 = 0 (exact optimum of that model)",
+                 "max_px_with_rational": errs[1]}
+
+
+def _fit_tilt(q_d, q_p, model12, fit12, max_iter):
+    """The 14-coefficient (tilted) fit: LM over all 14 from the 12-coefficient fit with
+    tauX = tauY = 0; the tilt is kept when it lowers the maximum error, else the 12-coefficient
+    model is returned as 14 coefficients with zero tilt (the selection then prefers the 12)."""
+    start = OpenCVModel(np.r_[model12.coeffs, 0.0, 0.0], centre=model12.centre, scale=model12.scale, n=14)
+    m, res = fit_pairs(q_d, q_p, start, fix_centre=True, max_iter=max_iter)
+    errs = [_max_error(mm, q_d, q_p) for mm in (start, m)]
+    fit = {"success": bool(res.success), "status": res.status, "iterations": int(res.nit), "message": res.message,
+           "start": f"the 12-coefficient fit ({fit12['start']}) with zero tilt, then LM"}
+    if errs[1] < errs[0]:
+        return m, dict(fit, tilt_kept=True, max_px_without_tilt=errs[0])
+    return start, dict(fit, tilt_kept=False, max_px_with_tilt=errs[1])
+
+
+EXPORT_CANDIDATES = {"opencv": (5, 8, 12, 14, "fisheye"), "ros": (5, 8, "fisheye")}
 ROS_MODELS = {5: "plumb_bob", 8: "rational_polynomial", "fisheye": "equidistant"}
 
 
 def best_conversion(calib: Calibration, fmt: str = "opencv", *, conversions=None):
     """The OpenCV model that carries ``calib`` best, among what the format ``fmt`` can carry
-    (:data:`EXPORT_CANDIDATES`: OpenCV 5, 8 rational, 12 rational + thin prism, or
+    (:data:`EXPORT_CANDIDATES`: OpenCV 5, 8 rational, 12 rational + thin prism, 14 + tilt, or
     ``cv2.fisheye``; ROS plumb_bob, rational_polynomial or equidistant).
 
     Every model is fitted twice, over the boards' hull and over the whole image. The fits that
@@ -498,7 +522,7 @@ def export_opencv(calib: Calibration, *, coefficients=None, conversion=None, max
     ``camera_matrix``, ``distortion_model`` ("opencv": ``cv2.calibrateCamera``'s model, or
     "fisheye": ``cv2.fisheye``'s), ``distortion_coefficients`` and ``conversion_error_px``.
 
-    ``coefficients`` 4/5/8/12/"fisheye" (see :func:`convert_to_opencv`), a precomputed
+    ``coefficients`` 4/5/8/12/14/"fisheye" (see :func:`convert_to_opencv`), a precomputed
     ``conversion``, or neither: the model that reproduces the calibration best inside the boards'
     region (:func:`best_conversion`). ``max_error_px``: raise EstimationError if the conversion is
     worse than this inside the boards' region.

@@ -41,9 +41,9 @@ def _cmd_export(args) -> int:
 def _coefficients(text):
     if text == "fisheye":
         return text
-    if text in ("4", "5", "8", "12"):
+    if text in ("4", "5", "8", "12", "14"):
         return int(text)
-    raise InputError(f"--coefficients must be 4, 5, 8, 12 or fisheye, got {text!r}")
+    raise InputError(f"--coefficients must be 4, 5, 8, 12, 14 or fisheye, got {text!r}")
 
 
 def conversion_lines(table, chosen, fmt) -> list[str]:
@@ -134,9 +134,9 @@ def register_cli(sub) -> None:
     e.add_argument("--model", required=True, metavar="FILE", help="lenscal.model/1 file")
     e.add_argument("--format", required=True, choices=["opencv", "ros", "json"], help="output format")
     e.add_argument("--output", metavar="FILE", help="file to write (default: next to the model)")
-    e.add_argument("--coefficients", type=_coefficients, metavar="{4,5,8,12,fisheye}",
+    e.add_argument("--coefficients", type=_coefficients, metavar="{4,5,8,12,14,fisheye}",
                    help="the OpenCV model to fit: 4/5 (k1 k2 p1 p2 [k3]), 8 (rational), 12 (rational + thin prism; "
-                        "OpenCV only), fisheye (cv2.fisheye / ROS equidistant); default: among those faithful inside the boards' "
+                        "OpenCV only), 14 (+ tilted sensor tauX tauY; OpenCV only), fisheye (cv2.fisheye / ROS equidistant); default: among those faithful inside the boards' "
                         "hull, the one that strays least over the image; without one, the closest inside the hull")
     e.add_argument("--camera-name", help="ROS camera_name (default 'camera')")
     e.add_argument("--max-error", type=float, metavar="PX",

@@ -28,6 +28,7 @@ FCCM_VARIANTS = {
     "rational": (8, cv2.CALIB_RATIONAL_MODEL),
     "thin_prism": (12, cv2.CALIB_THIN_PRISM_MODEL),
     "rational_thin_prism": (12, cv2.CALIB_RATIONAL_MODEL | cv2.CALIB_THIN_PRISM_MODEL),
+    "tilted": (14, cv2.CALIB_RATIONAL_MODEL | cv2.CALIB_THIN_PRISM_MODEL | cv2.CALIB_TILTED_MODEL),
 }
 
 
@@ -44,7 +45,7 @@ def fccm(obs: Observations, *, variant="k1k2p1p2", fix_principal_point=False, fi
       ``"k1k2p1p2"`` (default, the paper's second-order radial + tangential, ``CALIB_FIX_K3``, n=4),
       ``"k3"`` (+k3, n=5), ``"rational"`` (k1..k6 p1 p2, n=8),
       ``"thin_prism"`` (k1 k2 p1 p2 k3 + s1..s4, k4..k6 held at 0, n=12),
-      ``"rational_thin_prism"`` (all 12).
+      ``"rational_thin_prism"`` (all 12), ``"tilted"`` (all 14: + the sensor's tilt tauX tauY).
     - ``fix_principal_point``, ``fix_aspect_ratio``: OpenCV's flags of the same names.
     - ``max_iter`` / ``eps``: LM termination (OpenCV's default of 30 iterations is raised; ``eps``
       is OpenCV's relative parameter-change threshold).
@@ -111,7 +112,7 @@ def fccm(obs: Observations, *, variant="k1k2p1p2", fix_principal_point=False, fi
         sq.append(d2)
         view_rms_ours[v.name] = float(np.sqrt(d2.mean()))
     std_in = np.asarray(std_in, float).ravel()
-    std_names = ["fx", "fy", "cx", "cy"] + list(OpenCVModel._NAMES[:min(12, max(0, std_in.size - 4))])
+    std_names = ["fx", "fy", "cx", "cy"] + list(OpenCVModel._NAMES[:min(14, max(0, std_in.size - 4))])
     diag = {"rms_px": float(rms),
             "view_rms_px": {v.name: float(np.ravel(per_view)[j]) for j, v in enumerate(obs.views)},
             "rms_px_lenscal": float(np.sqrt(np.concatenate(sq).mean())),
