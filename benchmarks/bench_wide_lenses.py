@@ -4,12 +4,14 @@ lenscal model, by the residual distortion field against the truth.
 Run (from the repo root)::
 
     python benchmarks/bench_wide_lenses.py [--seeds 5] [--sigmas 0.1 0.5] [--levels fisheye rational division]
+    python benchmarks/bench_wide_lenses.py --levels mustache tilted decentred equisolid telephoto
         [--json out.json]
 
 Data: ``lenscal.simulate(level, sigma, rng=seed)`` (15 training views, 28 x 40 corners,
 640 x 480, tilts to 70 degrees) for the simulator's wide lenses: "fisheye" (Kannala-Brandt,
 f = 330 px, ~136 degrees diagonal), "rational" (OpenCV's 8-coefficient model, ~133 degrees),
-"division" (rational 0/1, k = -0.35). Metric (:func:`lenscal.evaluation.field_error`): the
+"division" (rational 0/1, k = -0.35); and lenses never tuned on (:data:`UNSEEN`: "mustache",
+"tilted", "decentred", "equisolid", "telephoto"). Metric (:func:`lenscal.evaluation.field_error`): the
 undistortion of each calibration against the true one after the best homography (any homography
 of an ideal image is equally pinhole), px RMS, over
 
@@ -41,6 +43,7 @@ import numpy as np
 
 import lenscal
 from lenscal.evaluation.field import field_error, image_grid, inside_polygon, training_region
+from lenscal.models import make_model
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from bench_heldout_real import OPENCV, fit_fisheye, fit_opencv  # noqa: E402
@@ -54,6 +57,33 @@ FIXED = {
     "fisheye r2t": dict(model="fisheye", radial=2), "fisheye r3t": dict(model="fisheye", radial=3),
     "fisheye r4t": dict(model="fisheye", radial=4),
 }
+
+
+# Lenses the selection was never tuned on (``--levels`` names beside the simulator's own): each
+# is (family, options, coefficients, centre px, focal px) on the same 640 x 480 sensor, the
+# coefficients on the scale of the focal length.
+UNSEEN = {
+    # a "mustache" lens: barrel in the centre, pincushion towards the corners (OpenCV's k1 < 0 < k2)
+    "mustache": ("opencv", {"n": 5}, [-0.25, 0.35, 0.0, 0.0, 0.0], (322.0, 238.0), 500.0),
+    # a tilted sensor (OpenCV's 14 coefficients, tauX 1.1 deg, tauY -1.7 deg) on a moderate barrel lens
+    "tilted": ("opencv", {"n": 14}, [-0.2, 0.05, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0.02, -0.03], (320.0, 240.0), 600.0),
+    # strong decentring: the paper's polynomial about a centre 29 px off the principal point
+    "decentred": ("polynomial", {"radial": 2, "tangential": True}, [-0.25, 0.02, 0.004, -0.003], (345.0, 225.0),
+                  700.0),
+    # an equisolid fisheye (r = 2 f sin(theta / 2): cv2.fisheye's series of it) of ~167 degrees diagonal
+    "equisolid": ("kannala_brandt", {}, [-1 / 24, 1 / 1920, -1 / 322560, 1 / 92897280], (321.0, 241.0), 300.0),
+    # a long lens with a little pincushion (focal 2000 px: weak perspective)
+    "telephoto": ("polynomial", {"radial": 1, "tangential": False}, [0.02], (318.0, 243.0), 2000.0),
+}
+
+
+def simulate_lens(level, sigma, seed):
+    """The simulator's ``level`` or an :data:`UNSEEN` lens."""
+    if level not in UNSEEN:
+        return lenscal.simulate(level, sigma, rng=seed)
+    family, config, coeffs, centre, focal = UNSEEN[level]
+    truth = make_model(family, centre=centre, scale=focal, coeffs=coeffs, **config)
+    return lenscal.simulate("hard", sigma, rng=seed, distortion=truth, focal=focal)
 
 
 class _Undistort:
@@ -79,7 +109,7 @@ def field(undistort_model, truth, size, region):
 
 
 def run_one(level, sigma, seed):
-    sim = lenscal.simulate(level, sigma, rng=seed)
+    sim = simulate_lens(level, sigma, seed)
     size = sim.train.image_size
     truth = sim.camera.distortion
     hull = training_region(sim.train)

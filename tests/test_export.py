@@ -146,6 +146,24 @@ def test_a_tilted_sensor_is_carried_by_the_14_coefficient_model():
     assert best_conversion(c, "ros")[0].n in (5, 8, "fisheye")  # ROS has no tilt
 
 
+def test_the_rational_fit_keeps_its_coefficients_in_bounds(monkeypatch):
+    """A distortion centre 50 px off the principal point with thin prism terms: the rational LM
+    (kept: it lowers the maximum error by > 10 %) ran to coefficients of 5e4 for its last
+    0.01 px; penalised (export.RIDGE_PX) they stay within 1e3 at the same conversion error."""
+    import lenscal.export as ex
+    from lenscal.models import PolynomialModel
+    lens = PolynomialModel([-0.3, 0.1, -0.05, 0.004, -0.003, 0.01, -0.008], centre=(360.0, 215.0), scale=750.0,
+                           radial=3, tangential=True, prism=True)
+    c = _calib(lens)
+    ridged = {n: convert_to_opencv(c, coefficients=n, region="image") for n in (12, 14)}
+    monkeypatch.setattr(ex, "RIDGE_PX", 0.0)
+    free = {n: convert_to_opencv(c, coefficients=n, region="image") for n in (12, 14)}
+    for n in (12, 14):
+        assert ridged[n].fit["rational_kept"] and free[n].fit["rational_kept"]
+        assert np.abs(free[n].coefficients).max() > 1e4 > 1e3 > np.abs(ridged[n].coefficients).max()
+        assert ridged[n].rms_px < 1.01 * free[n].rms_px and ridged[n].max_px < 1.05 * free[n].max_px
+
+
 # --------------------------------------------------------------------------- formats
 def test_opencv_yaml_is_readable_by_cv2_filestorage(soft):
     calib, conv = soft

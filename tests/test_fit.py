@@ -63,3 +63,28 @@ def test_ill_conditioned_closed_form_falls_back_to_svd():
     cost = lambda k: float(np.sum((A @ k - b) ** 2))
     assert np.linalg.cond(A) > 1e8
     assert cost(k) <= cost(k_ref) * (1 + 1e-9)
+
+
+def test_fit_pairs_holds_named_coefficients_and_penalises_their_size():
+    """``hold`` keeps the named coefficients at the start's values; ``ridge_px`` trades a
+    coefficient of magnitude k for ridge_px * k px RMS: the rational terms that only cancel each
+    other (pairs from a 5-coefficient lens, fitted with 8) stay small, the fit stays exact."""
+    from lenscal.errors import InputError
+    from lenscal.methods.fit import fit_pairs
+    rng = np.random.default_rng(3)
+    truth = OpenCVModel([-0.2, 0.05, 0.001, -0.0005, 0.01], centre=(320.0, 240.0), scale=(500.0, 500.0))
+    q_p = np.column_stack([rng.uniform(0, 640, 600), rng.uniform(0, 480, 600)])
+    q_d = truth.forward(q_p)
+    start = OpenCVModel([0, 0, 0, 0, 0, 0.3, 0, 0], centre=(320.0, 240.0), scale=(500.0, 500.0), n=8)
+    held, _ = fit_pairs(q_d, q_p, start, fix_centre=True, hold=("k4", "k5", "k6"))
+    np.testing.assert_array_equal(held.coeffs[5:], [0.3, 0, 0])
+    free, _ = fit_pairs(q_d, q_p, start, fix_centre=True, max_iter=300)
+    ridged, _ = fit_pairs(q_d, q_p, start, fix_centre=True, max_iter=300, ridge_px=1e-5)
+    for m in (free, ridged):
+        assert np.abs(m.forward(q_p) - q_d).max() < 1e-3
+    assert np.abs(ridged.coeffs).max() <= np.abs(free.coeffs).max() + 1e-9
+    assert np.abs(ridged.coeffs).max() < 1.0
+    with pytest.raises(InputError, match="cannot hold tauX"):
+        fit_pairs(q_d, q_p, start, hold=("tauX",))
+    with pytest.raises(InputError, match="ridge_px"):
+        fit_pairs(q_d, q_p, start, ridge_px=-1.0)

@@ -42,6 +42,10 @@ _N_OPENCV = (4, 5, 8, 12, 14)
 _WARN_PX = 0.1  # a conversion worse than this gets a WARNING line in the exported file
 FAITHFUL_RMS_PX = 0.1  # an export reproduces the model inside the boards' hull to this RMS ...
 FAITHFUL_MAX_PX = 0.5  # ... and this maximum (px, distorted image)
+# the LM fits of the rational (and tilted) models: a coefficient of magnitude k costs as much as
+# RIDGE_PX * k px RMS of conversion error (:func:`lenscal.methods.fit.fit_pairs`): without it the
+# nearly degenerate numerator / denominator pair ran to 1e7-1e11 for 0.005 px (opencsp)
+RIDGE_PX = 1e-5
 
 
 @dataclass(frozen=True, eq=False)
@@ -264,10 +268,11 @@ def convert_to_opencv(calib: Calibration, *, coefficients=None, grid_step=8.0, m
     closed form is already the least-squares optimum; LM (:func:`lenscal.methods.fit.fit_pairs`,
     centre fixed) confirms it. With them the problem is nearly degenerate (the denominator
     duplicates the numerator's terms): LM buys a slightly lower RMS with huge, cancelling
-    coefficients and sometimes a *larger* worst case or a pole. So the rational fit is kept only if
-    it lowers the region's maximum error by at least 10% over the best model with k4 = k5 = k6 = 0.
-    The tilted model (14) starts from the 12-coefficient fit with zero tilt; LM over all 14 is
-    kept when it lowers the region's maximum error.
+    coefficients and sometimes a *larger* worst case or a pole. So the LM penalises the
+    coefficients' size (:data:`RIDGE_PX`) and the rational fit is kept only if it lowers the
+    region's maximum error by at least 10% over the best model with k4 = k5 = k6 = 0.
+    The tilted model (14) starts from the 12-coefficient fit with zero tilt (k4..k6 held at zero
+    unless that fit kept them); its LM is kept when it lowers the region's maximum error.
     """
     # poles, the fisheye's edge and unsolvable pixels are handled as non-finite values (left out and
     # counted), never as numpy warnings reaching the user
@@ -352,7 +357,7 @@ def _fit_rational(q_d, q_p, template, max_iter):
     c[[0, 1, 4]] -= c[[5, 6, 7]]
     c[5:8] = 0.0
     lin = lin.with_coeffs(c)
-    m, res = fit_pairs(q_d, q_p, lin, fix_centre=True, max_iter=max_iter)
+    m, res = fit_pairs(q_d, q_p, lin, fix_centre=True, max_iter=max_iter, ridge_px=RIDGE_PX)
     fit_lm = {"success": bool(res.success), "status": res.status, "iterations": int(res.nit), "message": res.message}
     errs = [_max_error(mm, q_d, q_p) for mm in (lin, m)]
     if errs[1] <= 0.9 * errs[0]:
@@ -364,14 +369,18 @@ def _fit_rational(q_d, q_p, template, max_iter):
 
 
 def _fit_tilt(q_d, q_p, model12, fit12, max_iter):
-    """The 14-coefficient (tilted) fit: LM over all 14 from the 12-coefficient fit with
-    tauX = tauY = 0; the tilt is kept when it lowers the maximum error, else the 12-coefficient
-    model is returned as 14 coefficients with zero tilt (the selection then prefers the 12)."""
+    """The 14-coefficient (tilted) fit: LM from the 12-coefficient fit with tauX = tauY = 0, its
+    rational terms k4..k6 held at zero where the 12's fit did not keep them (free, the LM trades
+    the tilt against huge cancelling rational coefficients); the tilt is kept when it lowers the
+    maximum error, else the 12-coefficient model is returned as 14 coefficients with zero tilt
+    (the selection then prefers the 12)."""
     start = OpenCVModel(np.r_[model12.coeffs, 0.0, 0.0], centre=model12.centre, scale=model12.scale, n=14)
-    m, res = fit_pairs(q_d, q_p, start, fix_centre=True, max_iter=max_iter)
+    hold = () if fit12.get("rational_kept") else ("k4", "k5", "k6")
+    m, res = fit_pairs(q_d, q_p, start, fix_centre=True, max_iter=max_iter, hold=hold, ridge_px=RIDGE_PX)
     errs = [_max_error(mm, q_d, q_p) for mm in (start, m)]
     fit = {"success": bool(res.success), "status": res.status, "iterations": int(res.nit), "message": res.message,
-           "start": f"the 12-coefficient fit ({fit12['start']}) with zero tilt, then LM"}
+           "start": f"the 12-coefficient fit ({fit12['start']}) with zero tilt, then LM",
+           "rational_kept": bool(fit12.get("rational_kept"))}
     if errs[1] < errs[0]:
         return m, dict(fit, tilt_kept=True, max_px_without_tilt=errs[0])
     return start, dict(fit, tilt_kept=False, max_px_with_tilt=errs[1])

@@ -81,16 +81,30 @@ def centre_terms(centre, image_size, prior=None, about=None):
 
 
 def fit_pairs(q_d, q_p, model: DistortionModel, *, fix_centre=False, image_size=None, loss="linear",
-              f_scale=1.0, max_iter=100) -> tuple[DistortionModel, LMResult]:
+              f_scale=1.0, max_iter=100, hold=(), ridge_px=0.0) -> tuple[DistortionModel, LMResult]:
     """Eq. 16: LM over the coefficients (and centre unless ``fix_centre``) on point pairs, residual
-    ``U(q_d) - q_p`` (or ``D(q_p) - q_d`` for distort-direction models), in pixels."""
+    ``U(q_d) - q_p`` (or ``D(q_p) - q_d`` for distort-direction models), in pixels. ``hold``:
+    names of coefficients kept at the model's values. ``ridge_px``: a coefficient of magnitude
+    ``k`` costs as much as ``ridge_px * k`` px RMS of the pairs' residual (rows
+    ``ridge_px sqrt(N) k`` for the free coefficients, N pairs): keeps a nearly degenerate model
+    (OpenCV's rational terms) from huge cancelling coefficients."""
     q_d, q_p = _valid_pairs(q_d, q_p)
     src, dst = (q_d, q_p) if model.closed_form == "undistort" else (q_p, q_d)
     P = len(model.theta)
-    free = np.arange(P - 2) if fix_centre else np.arange(P)
+    unknown = sorted(set(hold) - set(model.param_names))
+    if unknown:
+        raise InputError(f"cannot hold {', '.join(unknown)}: not coefficients of the {model.name} model")
+    held = [model.param_names.index(n) for n in hold]
+    free = np.setdiff1d(np.arange(P - 2) if fix_centre else np.arange(P), held)
     if 2 * len(src) < free.size:
         raise EstimationError(f"fitting {free.size} parameters needs at least {free.size} equations")
     theta0 = model.theta
+    if not (np.isfinite(ridge_px) and ridge_px >= 0):
+        raise InputError(f"`ridge_px` must be a non-negative number, got {ridge_px!r}")
+    ridge_rows = free[free < P - 2] if ridge_px > 0 else np.zeros(0, int)
+    ridge = ridge_px * np.sqrt(len(src))
+    R = np.zeros((ridge_rows.size + ridge_rows.size % 2, free.size))  # (pairs of rows: the loss groups)
+    R[np.arange(ridge_rows.size), np.searchsorted(free, ridge_rows)] = ridge
 
     def residual(x, jac):
         theta = theta0.copy()
@@ -109,6 +123,10 @@ def fit_pairs(q_d, q_p, model: DistortionModel, *, fix_centre=False, image_size=
                 Jbf = np.zeros((2, free.size))
                 Jbf[:, -2:] = Jb
                 J = np.vstack([J, Jbf])
+        if ridge_rows.size:
+            r = np.concatenate([r, ridge * theta[ridge_rows], np.zeros(ridge_rows.size % 2)])
+            if jac:
+                J = np.vstack([J, R])
         return (r, J) if jac else r
 
     res = levenberg_marquardt(residual, theta0[free], loss=loss, f_scale=f_scale, loss_group=2,
