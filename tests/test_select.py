@@ -176,3 +176,34 @@ def test_no_numpy_warning_leaks_from_the_wide_lens_tie_break():
     rows = [r for r in calib.diagnostics["model_selection"]["candidates"] if r.get("extrapolation_rms_px") is not None]
     assert any(r["extrapolation_rms_px"] == float("inf") for r in rows)  # the case this test is about
     assert all(r["extrapolation_rms_px"] < float("inf") for r in rows if r["chosen"])
+
+
+def _simulated(family, config, coeffs, centre, focal, sigma=0.1, seed=0):
+    """bench_wide_lenses.py's lenses (15 training views, 5 test views)."""
+    from lenscal.models import make_model
+    truth = make_model(family, centre=centre, scale=focal, coeffs=coeffs, **config)
+    return simulate("hard", sigma, rng=seed, distortion=truth, focal=focal)
+
+
+def test_a_richer_member_beyond_the_neighbours_is_fitted_when_its_estimate_is_clearly_better():
+    """A mustache lens (OpenCV k1 = -0.25, k2 = 0.35; benchmarks/bench_wide_lenses.py "mustache"):
+    radial 3 looks worse than the base radial 2, radial 4 clearly better. Searching only the
+    neighbours stopped at radial 2 (boards 0.055 px, whole image 0.26 px); the far member is
+    fitted, which takes the selection on to the wide families (rational 2/2: 0.006 / 0.019)."""
+    sim = _simulated("opencv", {"n": 5}, [-0.25, 0.35, 0.0, 0.0, 0.0], (322.0, 238.0), 500.0)
+    calib = lenscal.calibrate(sim.train)
+    fe = field_errors(calib, sim, train=sim.train)
+    chosen = calib.diagnostics["model_selection"]["chosen"]
+    assert chosen != "polynomial radial=2 tangential"
+    assert fe["train_region"]["rms_px"] < 0.02 and fe["image"]["rms_px"] < 0.1, (chosen, fe)
+
+
+def test_a_member_fit_lost_in_a_far_minimum_is_refitted_from_the_closed_form():
+    """A ~167-degree equisolid fisheye: fisheye radial 3 fitted from its second-order estimate
+    about radial 3 + tangential ended at 21 px RMS (estimate 0.22); refitted from the closed form
+    on its neighbour's fit it is where its neighbours are."""
+    sim = _simulated("kannala_brandt", {}, [-1 / 24, 1 / 1920, -1 / 322560, 1 / 92897280], (321.0, 241.0), 300.0)
+    sel = lenscal.calibrate(sim.train).diagnostics["model_selection"]
+    rows = {r["model"]: r for r in sel["candidates"] if r["fitted"]}
+    assert "fisheye radial=3" in rows and "fisheye radial=3 tangential" in rows
+    assert rows["fisheye radial=3"]["train_rms_px"] < 1.01 * rows["fisheye radial=3 tangential"]["train_rms_px"]

@@ -448,6 +448,30 @@ _NOT_FITTED = OneToOne(ok=False, grid_step_px=0.0, n_points=0, outside_fraction=
                        max_roundtrip_px=float("inf"), region=None, reason="its full fit failed")
 
 
+def _far_member(at, frontier, moves, best, n_obs, with_cv):
+    """A richer polynomial member beyond the fitted members' neighbours whose estimate (about
+    any fitted member) beats ``best`` by the full margin: ``(candidate, the fitted member it was
+    scored about)`` with the lowest estimate, or None. The ladder is not convex: on a simulated
+    mustache lens (k1 < 0 < k2) radial 3 looks worse than radial 2 and radial 4 1.5 % better."""
+    found = None
+    for m in frontier:
+        for k, e in at[m.key].items():
+            if k in at or k in moves or e.n_coeffs <= best.n_coeffs or not _better(e, best, n_obs, with_cv):
+                continue
+            if found is None or _sse(e, with_cv) < _sse(found[0], with_cv):
+                found = (e, m)
+    return found
+
+
+LOST_FIT = 2.0  # a member's full fit ending above this multiple of its second-order training energy is refitted
+
+
+def _train_sse(rf, n_obs) -> float:
+    """A full refinement's training energy, px^2 over the ``n_obs`` corners."""
+    rms = rf.diagnostics.get("rms_px")
+    return float(rms) ** 2 * n_obs if rms is not None and np.isfinite(rms) else np.inf
+
+
 def fit_from_anchor(obs, family, config, anchor, *, scale="auto", **refine_options):
     """``family``'s member ``config`` fitted from a fitted polynomial ``anchor`` (FullRefinement):
     its closed form on the pairs observed corner -> anchor-undistorted corner, then the full
@@ -529,6 +553,8 @@ def select_model(obs, *, scale="auto", refine_options=None, families=("polynomia
             if family != "polynomial" or c.n_coeffs <= best.n_coeffs:
                 return True
             return _better(c, best, n_obs, with_cv, k_se=LOOK_SE)
+        def moves_look_better(moves, best):
+            return any(_better(c, best, n_obs, with_cv, k_se=0.0) and could_win(c, best) for c, _ in moves.values())
         own = {}      # member key -> its Candidate scored at its own fit
         tried = []    # every member fitted in full, admissible or not
         at = {}       # member key -> the scores of every member at that fit
@@ -572,6 +598,10 @@ def select_model(obs, *, scale="auto", refine_options=None, families=("polynomia
                         c = _further(family, m.config, c)
                         if c is None:
                             break
+            if family == "polynomial" and not moves_look_better(moves, best):
+                jump = _far_member(at, frontier, moves, best, n_obs, with_cv)
+                if jump is not None and _admissible(jump[0], obs, observed):
+                    moves[jump[0].key] = jump
             moves = list(moves.values())
             # better at all; in the wide families also simpler and not worse by the margin: their
             # base members are richer than many lenses need (the polynomial's is the paper's model,
@@ -585,6 +615,20 @@ def select_model(obs, *, scale="auto", refine_options=None, families=("polynomia
             for c, m in looks:
                 try:  # fit the neighbour in full from its second-order estimate about its fitted neighbour
                     rf_c = fit(family, c.config, start=(c.model, c.start_K, m.fitted.rvecs, m.fitted.tvecs))
+                    if _train_sse(rf_c, n_obs) > LOST_FIT * max(c.train_sse, 1e-300):
+                        # ended far above its own estimate: a far minimum (simulated equisolid fisheye,
+                        # fisheye radial 3 from radial 3 + tangential: 21 px RMS for an estimate of
+                        # 0.22); the closed form on the neighbour's fit is the other start
+                        step(describe(family, c.config))
+                        try:
+                            rf_a = fit_from_anchor(obs, family, c.config, m.fitted, scale=scale, **refine_options)
+                        except EstimationError:
+                            rf_a = None
+                        lost = np.sqrt(_train_sse(rf_c, n_obs) / n_obs)
+                        if rf_a is not None and _train_sse(rf_a, n_obs) < _train_sse(rf_c, n_obs):
+                            rf_c = rf_a
+                            c.note = (f"its fit from its second-order estimate ended at {lost:.3g} px RMS: refitted from "
+                                      f"the closed form on {m.name}'s fit")
                 except EstimationError as e:
                     try:  # an estimate beyond the corners' reach: from the closed form on the neighbour's fit
                         step(describe(family, c.config))
