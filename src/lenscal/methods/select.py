@@ -448,15 +448,20 @@ _NOT_FITTED = OneToOne(ok=False, grid_step_px=0.0, n_points=0, outside_fraction=
                        max_roundtrip_px=float("inf"), region=None, reason="its full fit failed")
 
 
+JUMP_FLOOR_PX2 = 1e-12  # ... and by at least this much per corner (noise-free data: the margin is ~0)
+
+
 def _far_member(at, frontier, moves, best, n_obs, with_cv):
     """A richer polynomial member beyond the fitted members' neighbours whose estimate (about
-    any fitted member) beats ``best`` by the full margin: ``(candidate, the fitted member it was
-    scored about)`` with the lowest estimate, or None. The ladder is not convex: on a simulated
+    any fitted member) beats ``best`` by the full margin (and :data:`JUMP_FLOOR_PX2`):
+    ``(candidate, the fitted member it was scored about)`` with the lowest estimate, or None. The ladder is not convex: on a simulated
     mustache lens (k1 < 0 < k2) radial 3 looks worse than radial 2 and radial 4 1.5 % better."""
     found = None
+    floor = JUMP_FLOOR_PX2 * n_obs
     for m in frontier:
         for k, e in at[m.key].items():
-            if k in at or k in moves or e.n_coeffs <= best.n_coeffs or not _better(e, best, n_obs, with_cv):
+            if k in at or k in moves or e.n_coeffs <= best.n_coeffs or not _better(e, best, n_obs, with_cv) \
+                    or not _sse(e, with_cv) < _sse(best, with_cv) - floor:
                 continue
             if found is None or _sse(e, with_cv) < _sse(found[0], with_cv):
                 found = (e, m)
