@@ -25,7 +25,9 @@ ones first (the rule below can only choose a member that was fitted), and scores
 fit; in the wide families, whose base members are richer than many lenses need, it also fits
 simpler neighbours the margin does not reject, and a neighbour whose estimate is not one-to-one
 (its own fit may be: started from the closed form on its neighbour's fit when the estimate is
-beyond the corners' reach). While searching, the current choice among the members fitted so far
+beyond the corners' reach). When no polynomial neighbour looks better, a richer member beyond
+them whose estimate beats the choice by the margin is fitted (the ladder is not convex); a fit
+that ends far above its estimate is refitted from the closed form. While searching, the current choice among the members fitted so far
 (:func:`_choose`) is the simplest unless a richer one is better by more than ``K_SE`` standard
 errors of the per-view differences; the family's choice at the end is the simplest fitted member
 the best one does not beat by that margin (:func:`_within_margin_of_best`, the one-standard-error
@@ -448,14 +450,17 @@ _NOT_FITTED = OneToOne(ok=False, grid_step_px=0.0, n_points=0, outside_fraction=
                        max_roundtrip_px=float("inf"), region=None, reason="its full fit failed")
 
 
-JUMP_FLOOR_PX2 = 1e-12  # ... and by at least this much per corner (noise-free data: the margin is ~0)
+# a member beyond the neighbours is fitted only when it beats the choice by the margin and by at
+# least this much energy per corner, px^2 (noise-free data: the margin itself is ~0)
+JUMP_FLOOR_PX2 = 1e-12
 
 
 def _far_member(at, frontier, moves, best, n_obs, with_cv):
     """A richer polynomial member beyond the fitted members' neighbours whose estimate (about
     any fitted member) beats ``best`` by the full margin (and :data:`JUMP_FLOOR_PX2`):
-    ``(candidate, the fitted member it was scored about)`` with the lowest estimate, or None. The ladder is not convex: on a simulated
-    mustache lens (k1 < 0 < k2) radial 3 looks worse than radial 2 and radial 4 1.5 % better."""
+    ``(candidate, the fitted member it was scored about)`` with the lowest estimate, or None.
+    The ladder is not convex: on a simulated mustache lens (k1 < 0 < k2) radial 3 looks worse
+    than radial 2 and radial 4 1.5 % better."""
     found = None
     floor = JUMP_FLOOR_PX2 * n_obs
     for m in frontier:
@@ -468,7 +473,9 @@ def _far_member(at, frontier, moves, best, n_obs, with_cv):
     return found
 
 
-LOST_FIT = 2.0  # a member's full fit ending above this multiple of its second-order training energy is refitted
+# a member's full fit ending above this multiple of its second-order training energy is refitted
+# from the closed form on its neighbour's fit
+LOST_FIT = 2.0
 
 
 def _train_sse(rf, n_obs) -> float:
@@ -546,7 +553,11 @@ def select_model(obs, *, scale="auto", refine_options=None, families=("polynomia
         member that was fitted), then the most promising, fits it in full from its
         estimate and scores it at its own fit; the current choice among the members fitted so far
         is :func:`_choose`'s (the simpler unless the richer is better by the margin), from their
-        own scores. It stops when no such neighbour is left, or after ``MAX_STEPS`` fits; the
+        own scores. In the polynomial family, when no neighbour looks better, a richer member
+        beyond them whose estimate beats the choice by the margin is the move
+        (:func:`_far_member`). A fit that ends above :data:`LOST_FIT` times its estimate's
+        energy is refitted from the closed form on its neighbour's fit (the lower one is kept).
+        It stops when no such neighbour is left, or after ``MAX_STEPS`` fits; the
         family's choice is then :func:`_within_margin_of_best`'s."""
         def key(cfg):
             return (family, tuple(sorted(cfg.items())))
