@@ -26,7 +26,7 @@ fit; in the wide families, whose base members are richer than many lenses need, 
 simpler neighbours the margin does not reject, and a neighbour whose estimate is not one-to-one
 (its own fit may be: started from the closed form on its neighbour's fit when the estimate is
 beyond the corners' reach). When no polynomial neighbour looks better, a richer member beyond
-them whose estimate beats the choice by the margin is fitted (the ladder is not convex); a fit
+them whose estimate beats the choice by ``JUMP_SE`` is fitted (the ladder is not convex); a fit
 that ends far above its estimate is refitted from the closed form. While searching, the current choice among the members fitted so far
 (:func:`_choose`) is the simplest unless a richer one is better by more than ``K_SE`` standard
 errors of the per-view differences; the family's choice at the end is the simplest fitted member
@@ -450,14 +450,18 @@ _NOT_FITTED = OneToOne(ok=False, grid_step_px=0.0, n_points=0, outside_fraction=
                        max_roundtrip_px=float("inf"), region=None, reason="its full fit failed")
 
 
-# a member beyond the neighbours is fitted only when it beats the choice by the margin and by at
-# least this much energy per corner, px^2 (noise-free data: the margin itself is ~0)
+# a member beyond the neighbours is fitted only when its estimate beats the choice by JUMP_SE
+# standard errors (an estimate several coefficients from the fit it is scored about is biased:
+# the paper's soft lens, seed 2, radial 5 + prism 1.5 SE better than radial 1 by its estimate, not
+# by its fit; the mustache lens, seed 0, radial 4 11.7 SE better than radial 2) and by at least
+# JUMP_FLOOR_PX2 per corner (noise-free data: the margin itself is ~0)
+JUMP_SE = 3.0
 JUMP_FLOOR_PX2 = 1e-12
 
 
 def _far_member(at, frontier, moves, best, n_obs, with_cv):
     """A richer polynomial member beyond the fitted members' neighbours whose estimate (about
-    any fitted member) beats ``best`` by the full margin (and :data:`JUMP_FLOOR_PX2`):
+    any fitted member) beats ``best`` by :data:`JUMP_SE` (and :data:`JUMP_FLOOR_PX2`):
     ``(candidate, the fitted member it was scored about)`` with the lowest estimate, or None.
     The ladder is not convex: on a simulated mustache lens (k1 < 0 < k2) radial 3 looks worse
     than radial 2 and radial 4 1.5 % better."""
@@ -465,7 +469,7 @@ def _far_member(at, frontier, moves, best, n_obs, with_cv):
     floor = JUMP_FLOOR_PX2 * n_obs
     for m in frontier:
         for k, e in at[m.key].items():
-            if k in at or k in moves or e.n_coeffs <= best.n_coeffs or not _better(e, best, n_obs, with_cv) \
+            if k in at or k in moves or e.n_coeffs <= best.n_coeffs or not _better(e, best, n_obs, with_cv, JUMP_SE) \
                     or not _sse(e, with_cv) < _sse(best, with_cv) - floor:
                 continue
             if found is None or _sse(e, with_cv) < _sse(found[0], with_cv):
@@ -554,7 +558,7 @@ def select_model(obs, *, scale="auto", refine_options=None, families=("polynomia
         estimate and scores it at its own fit; the current choice among the members fitted so far
         is :func:`_choose`'s (the simpler unless the richer is better by the margin), from their
         own scores. In the polynomial family, when no neighbour looks better, a richer member
-        beyond them whose estimate beats the choice by the margin is the move
+        beyond them whose estimate beats the choice by ``JUMP_SE`` is the move
         (:func:`_far_member`). A fit that ends above :data:`LOST_FIT` times its estimate's
         energy is refitted from the closed form on its neighbour's fit (the lower one is kept).
         It stops when no such neighbour is left, or after ``MAX_STEPS`` fits; the
