@@ -256,13 +256,14 @@ def convert_to_opencv(calib: Calibration, *, coefficients=None, grid_step=8.0, m
     """The OpenCV model closest to ``calib.distortion``, with K kept, and its conversion error.
 
     ``coefficients``: 4, 5 (k1 k2 p1 p2 k3), 8 (+ k4 k5 k6, rational), 12 (+ thin prism s1..s4),
-    14 (+ the sensor's tilt tauX tauY: ``cv2.CALIB_TILTED_MODEL``) or "fisheye" (``cv2.fisheye``'s 4 coefficients); None = the model's own count when it already is an
-    OpenCV model, else 5 (:func:`best_conversion` chooses instead). ``region``: where the fit
-    matters: "boards" (the training boards' hull, :func:`boards_region`: what lenscal's model was
-    fitted on), "image" (the whole image), "auto" (the boards when the calibration holds poses,
-    else the image). ``grid_step``: spacing (px) of the fitting grid. The error is always
-    measured at every pixel, over the whole image and inside the boards' hull. An OpenCV model
-    about K's centre with K's focal lengths converts exactly.
+    14 (+ the sensor's tilt tauX tauY: ``cv2.CALIB_TILTED_MODEL``) or "fisheye" (``cv2.fisheye``'s
+    4 coefficients); None = the model's own count when it already is an OpenCV model, else 5
+    (:func:`best_conversion` chooses instead). ``region``: where the fit matters: "boards" (the
+    training boards' hull, :func:`boards_region`: what lenscal's model was fitted on), "image"
+    (the whole image), "auto" (the boards when the calibration holds poses, else the image).
+    ``grid_step``: spacing (px) of the fitting grid. The error is always measured at every pixel,
+    over the whole image and inside the boards' hull. An OpenCV model about K's centre with K's
+    focal lengths converts exactly.
 
     Without the rational terms k4..k6 the OpenCV model is linear in its coefficients, so the
     closed form is already the least-squares optimum; LM (:func:`lenscal.methods.fit.fit_pairs`,
@@ -373,7 +374,7 @@ def _fit_tilt(q_d, q_p, model12, fit12, max_iter):
     rational terms k4..k6 held at zero where the 12's fit did not keep them (free, the LM trades
     the tilt against huge cancelling rational coefficients); the tilt is kept when it lowers the
     maximum error, else the 12-coefficient model is returned as 14 coefficients with zero tilt
-    (the selection then prefers the 12)."""
+    (:func:`best_conversion` then prefers the 12)."""
     start = OpenCVModel(np.r_[model12.coeffs, 0.0, 0.0], centre=model12.centre, scale=model12.scale, n=14)
     hold = () if fit12.get("rational_kept") else ("k4", "k5", "k6")
     m, res = fit_pairs(q_d, q_p, start, fix_centre=True, max_iter=max_iter, hold=hold, ridge_px=RIDGE_PX)

@@ -27,9 +27,9 @@ simpler neighbours the margin does not reject, and a neighbour whose estimate is
 (its own fit may be: started from the closed form on its neighbour's fit when the estimate is
 beyond the corners' reach). When no polynomial neighbour looks better, a richer member beyond
 them whose estimate beats the choice by ``JUMP_SE`` is fitted (the ladder is not convex); a fit
-that ends far above its estimate is refitted from the closed form. While searching, the current choice among the members fitted so far
-(:func:`_choose`) is the simplest unless a richer one is better by more than ``K_SE`` standard
-errors of the per-view differences; the family's choice at the end is the simplest fitted member
+that ends far above its estimate is refitted from the closed form. While searching, the current
+choice among the members fitted so far (:func:`_choose`) is the simplest unless a richer one is
+better by more than ``K_SE`` standard errors of the per-view differences; the family's choice at the end is the simplest fitted member
 the best one does not beat by that margin (:func:`_within_margin_of_best`, the one-standard-error
 rule); among members with as many
 coefficients, the fisheye family's first on a wide lens (held-out views cannot see the image
@@ -647,8 +647,8 @@ def select_model(obs, *, scale="auto", refine_options=None, families=("polynomia
                         lost = np.sqrt(_train_sse(rf_c, n_obs) / n_obs)
                         if rf_a is not None and _train_sse(rf_a, n_obs) < _train_sse(rf_c, n_obs):
                             rf_c = rf_a
-                            c.note = (f"its fit from its second-order estimate ended at {lost:.3g} px RMS: refitted from "
-                                      f"the closed form on {m.name}'s fit")
+                            c.note = (f"its fit from its second-order estimate ended at {lost:.3g} px RMS: "
+                                      f"refitted from the closed form on {m.name}'s fit")
                 except EstimationError as e:
                     try:  # an estimate beyond the corners' reach: from the closed form on the neighbour's fit
                         step(describe(family, c.config))
