@@ -141,6 +141,9 @@ def test_a_tilted_sensor_is_carried_by_the_14_coefficient_model():
     assert abs(c14.coefficients[13] - np.deg2rad(3.0)) < 2e-3
     chosen, table = best_conversion(c, "opencv")
     assert chosen.n == 14 and table[12].max_px > chosen.max_px
+    # each model's two fits are compared on a subgrid, the better one is measured at every pixel
+    assert all(t.pixels == W * H for t in table.values())
+    assert abs(table[14].rms_px - c14.rms_px) < 1e-9 or table[14].region != c14.region
     fs = _read_fs(export_opencv(c, conversion=chosen))
     np.testing.assert_array_equal(fs.getNode("distortion_coefficients").mat().ravel(), chosen.coefficients)
     assert best_conversion(c, "ros")[0].n in (5, 8, "fisheye")  # ROS has no tilt

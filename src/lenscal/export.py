@@ -46,6 +46,9 @@ FAITHFUL_MAX_PX = 0.5  # ... and this maximum (px, distorted image)
 # RIDGE_PX * k px RMS of conversion error (:func:`lenscal.methods.fit.fit_pairs`): without it the
 # nearly degenerate numerator / denominator pair ran to 1e7-1e11 for 0.005 px (opencsp)
 RIDGE_PX = 1e-5
+# best_conversion compares a model's two fits at every COMPARE_STEP-th pixel, then measures the
+# better one at every pixel
+COMPARE_STEP = 3
 
 
 @dataclass(frozen=True, eq=False)
@@ -197,7 +200,8 @@ class _Shared:
 
     def __init__(self, calib):
         self.calib = calib
-        self._hull = self._pixels = None
+        self._hull = None
+        self._pixels = {}
 
     @property
     def hull(self):
@@ -205,21 +209,24 @@ class _Shared:
             self._hull = (boards_region(self.calib),)
         return self._hull[0]
 
-    def pixels(self, size):
-        if self._pixels is None:
+    def pixels(self, size, step=1):
+        """(pixels q, U(q), inside the hull or None) over the grid of every ``step``-th pixel."""
+        if step not in self._pixels:
             from .evaluation.field import inside_polygon
-            q = _pixel_grid(size)
+            q = _pixel_grid(size, float(step))
             ideal = self.calib.undistort(q)
-            self._pixels = (q, ideal, inside_polygon(q, self.hull) if self.hull is not None else None)
-        return self._pixels
+            self._pixels[step] = (q, ideal, inside_polygon(q, self.hull) if self.hull is not None else None)
+        return self._pixels[step]
 
 
-def _measure(calib, m, size, tol=1e-6, shared=None):
+def _measure(calib, m, size, tol=1e-6, shared=None, step=1):
     """Conversion errors of OpenCV model ``m`` against ``calib`` at every pixel ``q`` of the image
     (and of the boards' hull): distorted image ``|D_cv(U(q)) - q|`` (both closed form); ideal
     image ``|U_cv(q) - U(q)|`` with ``U_cv`` as users will compute it (:func:`_undistort_cv`).
-    Pixels where the calibration's model is undefined (beyond its field of view) are left out."""
-    q, ideal, in_hull = (shared or _Shared(calib)).pixels(size)
+    Pixels where the calibration's model is undefined (beyond its field of view) are left out.
+    ``step`` > 1: at every ``step``-th pixel only (a cheaper comparison of two fits; the counts
+    are then of that grid)."""
+    q, ideal, in_hull = (shared or _Shared(calib)).pixels(size, step)
     ok = np.all(np.isfinite(ideal), axis=1)
     q, ideal = q[ok], ideal[ok]
     if not len(q):
@@ -281,7 +288,7 @@ def convert_to_opencv(calib: Calibration, *, coefficients=None, grid_step=8.0, m
         return _convert(calib, coefficients, grid_step, max_iter, region, _Shared(calib))
 
 
-def _convert(calib, coefficients, grid_step, max_iter, region, shared) -> OpenCVConversion:
+def _convert(calib, coefficients, grid_step, max_iter, region, shared, measure_step=1) -> OpenCVConversion:
     K = _camera_matrix(calib)
     size = tuple(int(v) for v in calib.image_size)
     src = calib.distortion
@@ -338,9 +345,16 @@ def _convert(calib, coefficients, grid_step, max_iter, region, shared) -> OpenCV
                "message": res.message, "start": "linear"}
     d = np.hypot(*(chosen.forward(q_p) - q_d).T)
     fit.update(grid_step_px=float(grid_step), fit_points=int(len(q_d)), fit_rms_px=float(np.sqrt(np.mean(d * d))))
-    e = _measure(calib, chosen, size, shared=shared)
-    return OpenCVConversion(chosen, K.copy(), size, e["rms"], e["max"], e["max_ideal"], False, e["pixels"],
-                            e["unsolved"], fit, e["board_rms"], e["board_max"], e["board_pixels"], fit_region)
+    return _measured(calib, OpenCVConversion(chosen, K.copy(), size, 0.0, 0.0, 0.0, False, 0, 0, fit,
+                                             region=fit_region), shared, measure_step)
+
+
+def _measured(calib, conv, shared, step=1):
+    """``conv`` (a fitted, not exact, conversion) with its errors measured at every ``step``-th pixel."""
+    e = _measure(calib, conv.model, conv.image_size, shared=shared, step=step)
+    return OpenCVConversion(conv.model, conv.camera_matrix, conv.image_size, e["rms"], e["max"], e["max_ideal"], False,
+                            e["pixels"], e["unsolved"], conv.fit, e["board_rms"], e["board_max"], e["board_pixels"],
+                            conv.region)
 
 
 def _max_error(m, q_d, q_p):
@@ -396,7 +410,8 @@ def best_conversion(calib: Calibration, fmt: str = "opencv", *, conversions=None
     (:data:`EXPORT_CANDIDATES`: OpenCV 5, 8 rational, 12 rational + thin prism, 14 + tilt, or
     ``cv2.fisheye``; ROS plumb_bob, rational_polynomial or equidistant).
 
-    Every model is fitted twice, over the boards' hull and over the whole image. The fits that
+    Every model is fitted twice, over the boards' hull and over the whole image (the two compared
+    at every :data:`COMPARE_STEP`-th pixel, the better measured at every pixel). The fits that
     reproduce ``calib`` inside the hull to :data:`FAITHFUL_RMS_PX` RMS and :data:`FAITHFUL_MAX_PX`
     max are *faithful*; of those, the one that strays least over the whole image wins (fewest
     pixels it cannot undistort, then the lowest whole-image RMS: a fit to the boards alone can
@@ -420,14 +435,19 @@ def best_conversion(calib: Calibration, fmt: str = "opencv", *, conversions=None
                                     refresh=False)
                 try:
                     with np.errstate(divide="ignore", invalid="ignore", over="ignore"):  # as convert_to_opencv
-                        fits.append(_convert(calib, n, 8.0, 200, region, shared))
+                        fits.append(_convert(calib, n, 8.0, 200, region, shared, measure_step=COMPARE_STEP))
                 except EstimationError as e:
                     errors.append(str(e))
                 bar.update(1)
                 if fits and fits[0].region == "image":  # no boards' hull: one fit is all there is
                     bar.update(1)
                     break
-            table[n] = _preferred(fits) if fits else errors[0]
+            if fits:  # the two fits compared on the subgrid, the better one measured at every pixel
+                pick = _preferred(fits)
+                with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+                    table[n] = pick if pick.exact else _measured(calib, pick, shared)
+            else:
+                table[n] = errors[0]
     ok = [table[n] for n in EXPORT_CANDIDATES[fmt] if isinstance(table[n], OpenCVConversion)]
     if not ok:
         raise EstimationError(f"no OpenCV model could be fitted to this calibration ({table})")
