@@ -19,7 +19,9 @@ of an ideal image is equally pinhole), px RMS, over
 - ``boards``: the pixels of a 65 x 49 grid inside the convex hull of the training corners (the
   homography fitted there).
 
-Points where a model's undistortion fails (no converged inverse, beyond its domain) are counted;
+Also the whole image's error in the captured image (``lenscal.methods.spread.ray_distances``
+against the truth: where each model's ray lands, px of the image; the ideal image magnifies a wide
+lens's periphery by sec^2 of the angle). Points where a model's undistortion fails (no converged inverse, beyond its domain) are counted;
 the RMS is given over the points every method undistorts (the fair comparison: OpenCV's inverses
 fail at the corners of wide images, and scored without them a model looks better than it is) and
 over each method's own points. Methods: lenscal's default (``lenscal.calibrate(obs)``, the model chosen from the
@@ -44,6 +46,7 @@ import numpy as np
 import lenscal
 from lenscal.evaluation.field import field_error, image_grid, inside_polygon, training_region
 from lenscal.models import make_model
+from lenscal.methods.spread import ray_distances
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from bench_heldout_real import OPENCV, fit_fisheye, fit_opencv  # noqa: E402
@@ -105,6 +108,13 @@ def field(undistort_model, truth, size, region):
         except Exception as e:  # noqa: BLE001 - a failed model is a result
             out[name] = {"rms": None, "failed": len(pts), "points": len(pts), "error": str(e),
                          "d": [float("nan")] * len(pts)}
+    # where the model's rays land in the captured image, against the truth's (px of the image)
+    try:
+        dc = ray_distances(undistort_model, truth, image_grid(size))
+        dc = None if dc is None else dc[np.isfinite(dc)]
+        out["image"]["captured"] = float(np.sqrt(np.mean(dc ** 2))) if dc is not None and dc.size else None
+    except Exception:  # noqa: BLE001
+        out["image"]["captured"] = None
     return out
 
 
@@ -148,7 +158,7 @@ def run_one(level, sigma, seed):
 
 
 def _mean(runs, method, where, key="rms_common"):
-    v = [r[method][where][key] for r in runs]
+    v = [r[method][where].get(key) for r in runs]
     return None if any(x is None for x in v) else float(np.mean(v))
 
 
@@ -161,14 +171,14 @@ def summarise(level, sigma, runs):
     fixed = [m for m in methods if m in FIXED]
     cv = [m for m in methods if m in OPENCV]
     print(f"\n### {level}, sigma {sigma} px ({len(runs)} seeds)\n")
-    print("| method | whole image: RMS px, common points | own points | failed | inside the boards: RMS px, "
-          "common points | own points | failed |")
-    print("|---|---|---|---|---|---|---|")
+    print("| method | whole image: RMS px, common points | own points | failed | captured px, own points | "
+          "inside the boards: RMS px, common points | own points | failed |")
+    print("|---|---|---|---|---|---|---|---|")
     f = lambda x: "fails" if x is None else f"{x:.4f}"  # noqa: E731
     for m in methods:
         print(f"| {m} | {f(_mean(runs, m, 'image'))} | {f(_mean(runs, m, 'image', 'rms'))} | "
-              f"{_failed(runs, m, 'image')} | {f(_mean(runs, m, 'boards'))} | {f(_mean(runs, m, 'boards', 'rms'))} | "
-              f"{_failed(runs, m, 'boards')} |")
+              f"{_failed(runs, m, 'image')} | {f(_mean(runs, m, 'image', 'captured'))} | "
+              f"{f(_mean(runs, m, 'boards'))} | {f(_mean(runs, m, 'boards', 'rms'))} | {_failed(runs, m, 'boards')} |")
     pts = {w: int(np.mean([r["lenscal default"][w]["common_points"] for r in runs])) for w in ("image", "boards")}
     print(f"\ncommon points (mean per seed): image {pts['image']} of 825, boards {pts['boards']}")
     chosen = {}
