@@ -82,8 +82,8 @@ def test_fit_pairs_holds_named_coefficients_and_penalises_their_size():
     ridged, _ = fit_pairs(q_d, q_p, start, fix_centre=True, max_iter=300, ridge_px=1e-5)
     for m in (free, ridged):
         assert np.abs(m.forward(q_p) - q_d).max() < 1e-3
-    assert np.abs(ridged.coeffs).max() <= np.abs(free.coeffs).max() + 1e-9
-    assert np.abs(ridged.coeffs).max() < 1.0
+    # the cancelling numerator/denominator pair is shrunk (free: |k4| 0.24, penalised: 0.10)
+    assert np.abs(ridged.coeffs).max() < 0.5 * np.abs(free.coeffs).max()
     with pytest.raises(InputError, match="cannot hold tauX"):
         fit_pairs(q_d, q_p, start, hold=("tauX",))
     with pytest.raises(InputError, match="ridge_px"):
