@@ -341,9 +341,8 @@ def _convert(calib, coefficients, grid_step, max_iter, region, shared, measure_s
     else:
         template = _template(n, centre, scale)
         chosen, res = fit_pairs(q_d, q_p, fit_closed_form(q_d, q_p, template), fix_centre=True, max_iter=max_iter)
-        fit = {"success": bool(res.success), "status": res.status, "iterations": int(res.nit),
-               "message": res.message, "start": "linear"}
-    d = np.hypot(*(chosen.forward(q_p) - q_d).T)
+        fit = dict(_lm_summary(res), start="linear")
+    d = _pair_errors(chosen, q_d, q_p)
     fit.update(grid_step_px=float(grid_step), fit_points=int(len(q_d)), fit_rms_px=float(np.sqrt(np.mean(d * d))))
     return _measured(calib, OpenCVConversion(chosen, K.copy(), size, 0.0, 0.0, 0.0, False, 0, 0, fit,
                                              region=fit_region), shared, measure_step)
@@ -357,9 +356,19 @@ def _measured(calib, conv, shared, step=1):
                             conv.region)
 
 
+def _pair_errors(m, q_d, q_p):
+    """(N,) px: ``|D_cv(q_p) - q_d|`` of OpenCV model ``m`` on the fitting pairs."""
+    return np.hypot(*(m.forward(q_p) - q_d).T)
+
+
 def _max_error(m, q_d, q_p):
-    e = np.hypot(*(m.forward(q_p) - q_d).T)
+    e = _pair_errors(m, q_d, q_p)
     return float(e.max()) if e.size and np.all(np.isfinite(e)) else np.inf
+
+
+def _lm_summary(res) -> dict:
+    """The fit record's LM part (:class:`lenscal.estimation.lm.LMResult`)."""
+    return {"success": bool(res.success), "status": res.status, "iterations": int(res.nit), "message": res.message}
 
 
 def _fit_rational(q_d, q_p, template, max_iter):
@@ -373,10 +382,9 @@ def _fit_rational(q_d, q_p, template, max_iter):
     c[5:8] = 0.0
     lin = lin.with_coeffs(c)
     m, res = fit_pairs(q_d, q_p, lin, fix_centre=True, max_iter=max_iter, ridge_px=RIDGE_PX)
-    fit_lm = {"success": bool(res.success), "status": res.status, "iterations": int(res.nit), "message": res.message}
     errs = [_max_error(mm, q_d, q_p) for mm in (lin, m)]
     if errs[1] <= 0.9 * errs[0]:
-        return m, dict(fit_lm, start="linear (k4..k6 = 0), then LM", rational_kept=True,
+        return m, dict(_lm_summary(res), start="linear (k4..k6 = 0), then LM", rational_kept=True,
                        max_px_without_rational=errs[0])
     return lin, {"success": True, "status": "linear", "iterations": 0, "start": "linear", "rational_kept": False,
                  "message": "linear least squares with k4 = k5 = k6 = 0 (exact optimum of that model)",
@@ -393,9 +401,8 @@ def _fit_tilt(q_d, q_p, model12, fit12, max_iter):
     hold = () if fit12.get("rational_kept") else ("k4", "k5", "k6")
     m, res = fit_pairs(q_d, q_p, start, fix_centre=True, max_iter=max_iter, hold=hold, ridge_px=RIDGE_PX)
     errs = [_max_error(mm, q_d, q_p) for mm in (start, m)]
-    fit = {"success": bool(res.success), "status": res.status, "iterations": int(res.nit), "message": res.message,
-           "start": f"the 12-coefficient fit ({fit12['start']}) with zero tilt, then LM",
-           "rational_kept": bool(fit12.get("rational_kept"))}
+    fit = dict(_lm_summary(res), start=f"the 12-coefficient fit ({fit12['start']}) with zero tilt, then LM",
+               rational_kept=bool(fit12.get("rational_kept")))
     if errs[1] < errs[0]:
         return m, dict(fit, tilt_kept=True, max_px_without_tilt=errs[0])
     return start, dict(fit, tilt_kept=False, max_px_with_tilt=errs[1])
@@ -427,15 +434,15 @@ def best_conversion(calib: Calibration, fmt: str = "opencv", *, conversions=None
     table = {} if conversions is None else conversions
     shared = _Shared(calib)
     todo = [n for n in EXPORT_CANDIDATES[fmt] if n not in table]
-    with stage("exports: OpenCV models fitted", total=2 * len(todo), unit="fit") as bar:
+    with stage("exports: OpenCV models fitted", total=2 * len(todo), unit="fit") as bar, \
+            np.errstate(divide="ignore", invalid="ignore", over="ignore"):  # as convert_to_opencv
         for n in todo:
             fits, errors = [], []
             for region in ("auto", "image"):
                 bar.set_postfix_str(f"{n} coefficients, {region}" if n != "fisheye" else f"fisheye, {region}",
                                     refresh=False)
                 try:
-                    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):  # as convert_to_opencv
-                        fits.append(_convert(calib, n, 8.0, 200, region, shared, measure_step=COMPARE_STEP))
+                    fits.append(_convert(calib, n, 8.0, 200, region, shared, measure_step=COMPARE_STEP))
                 except EstimationError as e:
                     errors.append(str(e))
                 bar.update(1)
@@ -444,8 +451,7 @@ def best_conversion(calib: Calibration, fmt: str = "opencv", *, conversions=None
                     break
             if fits:  # the two fits compared on the subgrid, the better one measured at every pixel
                 pick = _preferred(fits)
-                with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
-                    table[n] = pick if pick.exact else _measured(calib, pick, shared)
+                table[n] = pick if pick.exact else _measured(calib, pick, shared)
             else:
                 table[n] = errors[0]
     ok = [table[n] for n in EXPORT_CANDIDATES[fmt] if isinstance(table[n], OpenCVConversion)]

@@ -29,9 +29,9 @@ beyond the corners' reach). When no polynomial neighbour looks better, a richer 
 them whose estimate beats the choice by ``JUMP_SE`` is fitted (the ladder is not convex); a fit
 that ends far above its estimate is refitted from the closed form. While searching, the current
 choice among the members fitted so far (:func:`_choose`) is the simplest unless a richer one is
-better by more than ``K_SE`` standard errors of the per-view differences; the family's choice at the end is the simplest fitted member
-the best one does not beat by that margin (:func:`_within_margin_of_best`, the one-standard-error
-rule); among members with as many
+better by more than ``K_SE`` standard errors of the per-view differences; the family's choice at
+the end is the simplest fitted member the best one does not beat by that margin
+(:func:`_within_margin_of_best`, the one-standard-error rule); among members with as many
 coefficients, the fisheye family's first on a wide lens (held-out views cannot see the image
 corners, where the families part; a fisheye lens's projection is that family's), the polynomial's
 otherwise. The families' choices then compete the same way, except that on a wide lens the
@@ -573,8 +573,10 @@ def select_model(obs, *, scale="auto", refine_options=None, families=("polynomia
             if family != "polynomial" or c.n_coeffs <= best.n_coeffs:
                 return True
             return _better(c, best, n_obs, with_cv, k_se=LOOK_SE)
-        def moves_look_better(moves, best):
-            return any(_better(c, best, n_obs, with_cv, k_se=0.0) and could_win(c, best) for c, _ in moves.values())
+        def from_closed_form(c, m):
+            """Member ``c`` fitted from the closed form on the fitted member ``m``'s ideal corners."""
+            step(describe(family, c.config))
+            return fit_from_anchor(obs, family, c.config, m.fitted, scale=scale, **refine_options)
         own = {}      # member key -> its Candidate scored at its own fit
         tried = []    # every member fitted in full, admissible or not
         at = {}       # member key -> the scores of every member at that fit
@@ -618,41 +620,39 @@ def select_model(obs, *, scale="auto", refine_options=None, families=("polynomia
                         c = _further(family, m.config, c)
                         if c is None:
                             break
-            if family == "polynomial" and not moves_look_better(moves, best):
-                jump = _far_member(at, frontier, moves, best, n_obs, with_cv)
-                if jump is not None and _admissible(jump[0], obs, observed):
-                    moves[jump[0].key] = jump
-            moves = list(moves.values())
             # better at all; in the wide families also simpler and not worse by the margin: their
             # base members are richer than many lenses need (the polynomial's is the paper's model,
             # which it leaves only for a member that looks better: at high noise on the paper's hard
             # lens the simpler radial 1 is within the margin and 20 % worse over the image)
-            looks = [(c, m) for c, m in moves if (_better(c, best, n_obs, with_cv, k_se=0.0) and could_win(c, best))
+            looks = [(c, m) for c, m in moves.values()
+                     if (_better(c, best, n_obs, with_cv, k_se=0.0) and could_win(c, best))
                      or (family != "polynomial" and c.n_coeffs < best.n_coeffs
                          and not _better(best, c, n_obs, with_cv, k_se=STEP_DOWN_SE.get(family)))]
             looks.sort(key=lambda cm: (cm[0].n_coeffs > best.n_coeffs, _sse(cm[0], with_cv)))  # simpler first
+            if family == "polynomial" and not looks:  # no neighbour looks better: a member beyond them
+                jump = _far_member(at, frontier, moves, best, n_obs, with_cv)
+                if jump is not None and _admissible(jump[0], obs, observed):
+                    looks = [jump]
             visited = None
             for c, m in looks:
                 try:  # fit the neighbour in full from its second-order estimate about its fitted neighbour
                     rf_c = fit(family, c.config, start=(c.model, c.start_K, m.fitted.rvecs, m.fitted.tvecs))
-                    if _train_sse(rf_c, n_obs) > LOST_FIT * max(c.train_sse, 1e-300):
+                    sse_c = _train_sse(rf_c, n_obs)
+                    if sse_c > LOST_FIT * max(c.train_sse, 1e-300):
                         # ended far above its own estimate: a far minimum (simulated equisolid fisheye,
                         # fisheye radial 3 from radial 3 + tangential: 21 px RMS for an estimate of
                         # 0.22); the closed form on the neighbour's fit is the other start
-                        step(describe(family, c.config))
                         try:
-                            rf_a = fit_from_anchor(obs, family, c.config, m.fitted, scale=scale, **refine_options)
+                            rf_a = from_closed_form(c, m)
                         except EstimationError:
                             rf_a = None
-                        lost = np.sqrt(_train_sse(rf_c, n_obs) / n_obs)
-                        if rf_a is not None and _train_sse(rf_a, n_obs) < _train_sse(rf_c, n_obs):
+                        if rf_a is not None and _train_sse(rf_a, n_obs) < sse_c:
                             rf_c = rf_a
-                            c.note = (f"its fit from its second-order estimate ended at {lost:.3g} px RMS: "
-                                      f"refitted from the closed form on {m.name}'s fit")
+                            c.note = (f"its fit from its second-order estimate ended at {np.sqrt(sse_c / n_obs):.3g} "
+                                      f"px RMS: refitted from the closed form on {m.name}'s fit")
                 except EstimationError as e:
                     try:  # an estimate beyond the corners' reach: from the closed form on the neighbour's fit
-                        step(describe(family, c.config))
-                        rf_c = fit_from_anchor(obs, family, c.config, m.fitted, scale=scale, **refine_options)
+                        rf_c = from_closed_form(c, m)
                     except EstimationError:
                         c.note = f"its full fit failed: {e}"
                         c.one_to_one = _NOT_FITTED
