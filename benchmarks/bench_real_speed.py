@@ -5,10 +5,11 @@
 For every ``DATA/*/corners.*.json`` (views with no corner dropped): the best wall time of
 ``--repeat`` runs of ``lenscal.calibrate(obs)`` (the model chosen from the data, outliers screened,
 the residual field tried) and of ``cv2.calibrateCamera`` on the same corners with 5 coefficients
-and with the rational model (criteria 1000 iterations / 1e-14, as bench_heldout_real.py), and the
-ratios. Prints a markdown table; skips cleanly when DATA is absent.
+and with the rational model (bench_heldout_real.py's fits: criteria 1000 iterations / 1e-14), and
+the ratios. Prints a markdown table; skips cleanly when DATA is absent.
 """
 import argparse
+import sys
 import time
 from pathlib import Path
 
@@ -18,8 +19,10 @@ import numpy as np
 import lenscal
 from lenscal.observations import load_observations
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from bench_heldout_real import fit_opencv  # noqa: E402
+
 ROOT = Path(__file__).resolve().parents[1]
-CRIT = (cv2.TERM_CRITERIA_COUNT + cv2.TERM_CRITERIA_EPS, 1000, 1e-14)
 
 
 def best_wall(fn, repeat):
@@ -29,16 +32,6 @@ def best_wall(fn, repeat):
         out = fn()
         best = min(best, time.perf_counter() - t)
     return best, out
-
-
-def opencv(obs, flags):
-    p3 = obs.board.object_points().astype(np.float32)
-    obj, img = [], []
-    for v in obs.views:
-        ok = np.all(np.isfinite(v.corners), axis=1)
-        obj.append(p3[ok])
-        img.append(v.corners[ok].astype(np.float32))
-    return cv2.calibrateCamera(obj, img, tuple(obs.image_size), None, None, flags=flags, criteria=CRIT)
 
 
 def main():
@@ -56,8 +49,8 @@ def main():
     for f in files:
         obs = load_observations(f, skip_empty=True)
         t, calib = best_wall(lambda: lenscal.calibrate(obs), a.repeat)
-        t5, _ = best_wall(lambda: opencv(obs, 0), a.repeat)
-        t8, _ = best_wall(lambda: opencv(obs, cv2.CALIB_RATIONAL_MODEL), a.repeat)
+        t5, _ = best_wall(lambda: fit_opencv(0)(obs), a.repeat)
+        t8, _ = best_wall(lambda: fit_opencv(cv2.CALIB_RATIONAL_MODEL)(obs), a.repeat)
         chosen = calib.diagnostics.get("model_selection", {}).get("chosen", "?")
         print(f"| {f.parent.name}[{f.name[8:-5]}] | {len(obs)} | {sum(v.count for v in obs.views)} | {t:.2f} | "
               f"{chosen} | {t5:.3f} | {t8:.3f} | {t / t8:.1f} |", flush=True)
