@@ -425,3 +425,20 @@ def test_fisheye_closed_form_start_is_inside_the_domain_on_noisy_pairs():
     assert abs(start.coeffs[0] / m - 1) < 0.15  # noise in the regressor r' biases m up (~12% here)
     fitted, _ = fit_pairs(q_noisy, qp, start, image_size=SIZE)
     assert np.isfinite(fitted.undistort(q_noisy)).all()
+
+
+@pytest.mark.parametrize("radial, tangential", [(0, False), (2, False), (3, True), (4, False)])
+def test_fisheye_closed_form_scan_on_a_subsample_finds_the_full_scans_solution(monkeypatch, radial, tangential):
+    """Many noisy pairs: the scan over m on every k-th pair, then down the grid on all pairs, ends
+    where the scan on all pairs does (the start is the same, only cheaper)."""
+    import lenscal.models.fisheye as fisheye_module
+    truth = FisheyeModel([1.6, -0.05, 0.01, -0.002], centre=(321.0, 238.0), scale=400.0, radial=3)
+    q = random_points(SIZE, 16000, seed=4)
+    rng = np.random.default_rng(5)
+    qp = truth.undistort(q) + rng.normal(0, 0.5, q.shape)
+    template = FisheyeModel(centre=(324.0, 236.0), scale=380.0, radial=radial, tangential=tangential)
+    assert len(q) > 4 * fisheye_module.SCAN_PAIRS
+    fast = fit_closed_form(q, qp, template)
+    monkeypatch.setattr(fisheye_module, "SCAN_PAIRS", 10 ** 9)
+    full = fit_closed_form(q, qp, template)
+    np.testing.assert_allclose(fast.coeffs, full.coeffs, rtol=1e-12, atol=1e-12)

@@ -43,6 +43,10 @@ _TAN_SERIES = np.array([
     4.6962953982309016e-09])
 _SERIES_BELOW = 0.25
 _LIMIT = (np.pi / 2) ** 2
+# the closed form's scan over m evaluates this many (m, pair) entries at a time (~8 MB per array)
+SCAN_ENTRIES = 1_000_000
+# ... on at most about this many pairs (every k-th), the brackets it finds scored on all of them
+SCAN_PAIRS = 2_000
 
 
 def tan_ratio(w, derivative=True):
@@ -78,6 +82,40 @@ def _atan_ratio(z):
     z = np.asarray(z, dtype=float)
     safe = np.where(z > 0, z, 1.0)
     return np.where(z > 0, np.arctan(safe) / safe, 1.0)
+
+
+def _scan_subsampled(scan, ms, n_pairs, lowest_minima):
+    """The closed form's scan over ``ms`` on every k-th of ``n_pairs`` pairs (about
+    :data:`SCAN_PAIRS`), then from each of its lowest minima (``lowest_minima(errs)``) down the
+    grid on all pairs to a local minimum of theirs: ``(errs on all pairs, inf where not computed;
+    the minima)``, or ``(None, None)`` when the pairs are few or a minimum found is beyond the
+    domain on all pairs (the caller then scans on all pairs). ``scan(ms, rows)``: the objective
+    (inf beyond the domain) at each m on the pairs ``rows``."""
+    stride = n_pairs // SCAN_PAIRS
+    if stride < 2:
+        return None, None
+    grid = len(ms)
+    errs = np.full(grid, np.nan)
+
+    def on_all(idx):
+        idx = [i for i in idx if 0 <= i < grid]
+        todo = [i for i in idx if np.isnan(errs[i])]
+        if todo:
+            errs[todo] = scan(ms[todo])
+        return idx
+
+    found = set()
+    for j in lowest_minima(scan(ms, slice(None, None, stride))):
+        while True:
+            low = min(on_all((j - 1, j, j + 1)), key=lambda i: (errs[i], i != j))
+            if low == j:
+                break
+            j = low
+        if not np.isfinite(errs[j]):
+            return None, None
+        found.add(j)
+    errs = np.where(np.isnan(errs), np.inf, errs)
+    return errs, sorted(found, key=lambda j: errs[j])
 
 
 class FisheyeModel(ComponentMajorModel):
@@ -193,7 +231,9 @@ class FisheyeModel(ComponentMajorModel):
         ``theta = atan(m r_p)/m``, and ``theta(r') - r' = sum_i k_i r'^(2i+1)`` is linear in k (one
         solve, residual in units of the distorted radius; the design does not depend on m, so it
         is factored once). ``m`` minimises that residual: a scan of ``grid`` values (the median ideal
-        point's angle 0..89.9 degrees in equal steps, m = 0 included), then bounded Brent
+        point's angle 0..89.9 degrees in equal steps, m = 0 included; beyond :data:`SCAN_PAIRS`
+        pairs on every k-th, then from each of its minima down the grid on all pairs, or on all when
+        one ends beyond the domain: :func:`_scan_subsampled`), then bounded Brent
         around the ``brackets`` lowest local minima of the scan (the residual is multimodal in m
         when k absorbs most of tan's curvature), then up to ``polish`` Gauss-Newton steps on m.
         A solution that would put a pair beyond 90 degrees is moved down to the largest m that
@@ -236,17 +276,38 @@ class FisheyeModel(ComponentMajorModel):
             b = rhs(m)
             return bool(np.all(np.abs(m * (b + r - (b - Q @ (Q.T @ b)))) < np.pi / 2 - 1e-9))
 
+        def scan(ms, rows=slice(None)):
+            """``objective(m)`` where ``inside(m)``, else inf, for every m of ``ms``, on the pairs
+            ``rows`` (their own QR factor), :data:`SCAN_ENTRIES` (m, pair) entries at a time."""
+            rr, rpr = r[rows], rp[rows]
+            Qr = Q if rows == slice(None) else np.linalg.qr(A[rows] / norms)[0]
+            batch = max(1, SCAN_ENTRIES // max(len(rr), 1))
+            out = np.empty(len(ms))
+            for s in range(0, len(ms), batch):
+                mb = ms[s:s + batch, None]
+                b = rpr * _atan_ratio(mb * rpr) - rr
+                res = b - (b @ Qr) @ Qr.T
+                ok = np.all(np.abs(mb * (b + rr - res)) < np.pi / 2 - 1e-9, axis=1)
+                out[s:s + batch] = np.where(ok, np.einsum("ij,ij->i", res, res), np.inf)
+            return out
+
         pos = rp[rp > 0]
         m_best = 0.0
         if pos.size:
             ms = np.tan(np.radians(np.linspace(0.0, 89.9, grid))) / float(np.median(pos))
-            errs = np.array([objective(mm) if inside(mm) else np.inf for mm in ms])
             # every local minimum of the scan (the objective is multimodal where k absorbs most of
             # tan's curvature; pairs beyond 90 degrees count as infinite), the lowest few polished
             # by bounded Brent; a polished m beyond the domain goes back to its boundary (bisection)
+            def lowest_minima(errs):
+                fin = np.isfinite(errs)
+                inner = np.flatnonzero(fin[1:-1] & (errs[1:-1] <= errs[:-2]) & (errs[1:-1] <= errs[2:])) + 1
+                return sorted(set(inner.tolist()) | {int(np.argmin(errs))}, key=lambda j: errs[j])[:brackets]
+
+            errs, cands = _scan_subsampled(scan, ms, len(r), lowest_minima)
+            if cands is None:
+                errs = scan(ms)
+                cands = lowest_minima(errs)
             fin = np.isfinite(errs)
-            inner = np.flatnonzero(fin[1:-1] & (errs[1:-1] <= errs[:-2]) & (errs[1:-1] <= errs[2:])) + 1
-            cands = sorted(set(inner.tolist()) | {int(np.argmin(errs))}, key=lambda j: errs[j])[:brackets]
             best_err = np.inf
             for j in cands:
                 if not fin[j]:
