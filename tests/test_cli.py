@@ -210,3 +210,32 @@ def test_detect_and_calibrate_from_images(shared_data, tmp_path, capsys):
     assert main(["detect", images[0], "--board", "7x5", "--output", str(tmp_path / "y.json"),
                  "--no-progress", "--workers", "1"]) == 2
     assert not (tmp_path / "y.json").exists()
+
+
+def test_a_corners_file_given_as_an_image_points_to_observations(simdir, tmp_path, capsys):
+    out = tmp_path / "model.json"
+    capsys.readouterr()
+    assert main(["calibrate", str(simdir / "train.json"), "--output", str(out)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "train.json is not an image" in err[0] and "--observations" in err[0], err
+    assert not out.exists()
+
+
+def test_selection_table_shows_every_member_the_outer_corner_test_scored_and_no_note_twice():
+    from lenscal.cli.common import selection_lines
+
+    def row(name, heldout, chosen=False, outer=None):
+        r = {"model": name, "coefficients": 3, "heldout_rms_px": heldout, "one_to_one": True, "chosen": chosen}
+        if outer is not None:
+            r["extrapolation_rms_px"] = outer
+        return r
+    rows = [row(f"cheap {i}", 0.30 + 0.001 * i) for i in range(8)]
+    rows += [row("scored late", 0.40, outer=0.7), row("picked", 0.35, chosen=True, outer=0.5)]
+    note = "2 wide-angle models ...: picked; cross-validation alone: scored late"
+    lines = selection_lines({"criterion": "c", "candidates": rows, "notes": [note, "other note"]}, limit=3,
+                            printed=[note])
+    shown = [ln.split()[0:2] for ln in lines[2:] if not ln.strip().startswith(("note", "("))]
+    assert ["scored", "late"] in shown and ["picked", "0.35000"] not in shown
+    assert sum("cheap" in ln for ln in lines) == 2  # limit 3 besides the chosen: the scored one and the best two
+    assert any("<- chosen" in ln and "picked" in ln for ln in lines)
+    assert not any(note in ln for ln in lines) and any("note: other note" in ln for ln in lines)

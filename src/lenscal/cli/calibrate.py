@@ -29,6 +29,10 @@ def _cmd_calibrate(args) -> int:
     if args.images:
         if args.observations is not None:
             raise InputError("give either images (with --board) or --observations, not both")
+        corner_files = [f for f in args.images if str(f).lower().endswith(".json")]
+        if corner_files:
+            raise InputError(f"{corner_files[0]} is not an image: a corners file (lenscal.observations/1) goes "
+                             f"with --observations {corner_files[0]}")
         from ..observations import save_observations
         if args.output_dir is not None:  # before the detection, not after
             from ..images import image_files, output_image_names
@@ -54,7 +58,8 @@ def _cmd_calibrate(args) -> int:
     if args.output_dir is not None:
         from .photos import run_output_dir
         if "model_selection" in calib.diagnostics:
-            for line in selection_lines(calib.diagnostics["model_selection"]):
+            for line in selection_lines(calib.diagnostics["model_selection"],
+                                        printed=calib.diagnostics.get("warnings", ())):
                 print(line, file=sys.stderr)
         for w in calib.diagnostics.get("warnings", []):
             print(f"warning: {cli_option_names(w, FIT_FLAGS)}", file=sys.stderr)
@@ -63,7 +68,8 @@ def _cmd_calibrate(args) -> int:
     d = calib.distortion
     fit = calib.diagnostics.get("distortion_fit", {})
     if "model_selection" in calib.diagnostics:
-        for line in selection_lines(calib.diagnostics["model_selection"]):
+        for line in selection_lines(calib.diagnostics["model_selection"],
+                                        printed=calib.diagnostics.get("warnings", ())):
             print(line, file=sys.stderr)
     print(f"{args.method}: {len(obs)} views, {sum(v.count for v in obs.views)} corners; "
           f"fit rms {fit.get('rms_px', float('nan')):.4f} px; centre ({d.centre[0]:.2f}, {d.centre[1]:.2f}); "

@@ -253,10 +253,12 @@ def cli_option_names(message: str, flags) -> str:
     return re.sub(r"(model option |option )?`([a-z_]+)`", sub, message)
 
 
-def selection_lines(selection: dict, limit: int = 6) -> list[str]:
+def selection_lines(selection: dict, limit: int = 6, printed=()) -> list[str]:
     """The model-selection table of ``diagnostics["model_selection"]`` as text lines: the criterion,
-    then the candidates fitted in full and the best others by held-out error (at most ``limit``
-    besides the chosen), one per line: model, coefficients, held-out RMS, chosen."""
+    then the chosen candidate, every one the outer-corner test scored (its note names them) and
+    the best others by held-out error (at most ``limit`` besides the chosen), one per line: model,
+    coefficients, held-out RMS, outer-corner RMS, chosen; then the notes not in ``printed``
+    (e.g. the warnings, which the caller prints itself)."""
     rows = [r for r in selection.get("candidates", []) if r.get("heldout_rms_px") is not None
             or r.get("train_rms_px") is not None]
 
@@ -264,7 +266,10 @@ def selection_lines(selection: dict, limit: int = 6) -> list[str]:
         v = r.get("heldout_rms_px")
         return v if v is not None else r.get("train_rms_px") or float("inf")
     chosen = [r for r in rows if r.get("chosen")]
-    shown = sorted((r for r in rows if not r.get("chosen") and r.get("one_to_one") is not False), key=err)[:limit]
+    scored = [r for r in rows if not r.get("chosen") and r.get("extrapolation_rms_px") is not None]
+    others = sorted((r for r in rows if not r.get("chosen") and r.get("one_to_one") is not False
+                     and r.get("extrapolation_rms_px") is None), key=err)
+    shown = scored + others[:max(0, limit - len(scored))]
     rejected = [r for r in rows if r.get("one_to_one") is False]
     outer = any(r.get("extrapolation_rms_px") is not None for r in rows)  # the wide-lens tie-break ran
     out = [f"model selection: {selection.get('criterion', '')}",
@@ -279,7 +284,8 @@ def selection_lines(selection: dict, limit: int = 6) -> list[str]:
         out.append(f"  ({len(rejected)} candidate(s) rejected: not one-to-one over the image, e.g. "
                    f"{rejected[0]['model']}: {rejected[0].get('rejected', '')})")
     for n in selection.get("notes", []):
-        out.append(f"  note: {n}")
+        if n not in printed:
+            out.append(f"  note: {n}")
     spread = spread_line(selection.get("spread"))
     if spread:
         out.append(f"  {spread}")
