@@ -10,6 +10,7 @@ import pytest
 from lenscal import InputError
 from lenscal.methods.fit import fit_closed_form, fit_pairs
 from lenscal.models import MODELS, FisheyeModel, PolynomialModel, RationalModel, make_model, model_from_dict
+from lenscal.models.base import invert
 from lenscal.models.fisheye import tan_ratio
 
 from test_models import (CONFIGS, FISHEYE_C, FISHEYE_F, assert_jac_close, image_grid,
@@ -317,6 +318,52 @@ def test_fisheye_distort_starts_inside_the_domain():
     info = fe.distort_info(qi)
     assert info.success
     np.testing.assert_allclose(fe.undistort(info.q), qi, rtol=0, atol=1e-9)
+
+
+def _edge_points(fe, fraction, n=360):
+    """Distorted points at ``fraction`` of the validity domain's edge, in ``n`` directions about
+    the centre (the edge by bisection per direction)."""
+    a = np.linspace(0, 2 * np.pi, n, endpoint=False)
+    u = np.column_stack([np.cos(a), np.sin(a)])
+    lo, hi = np.zeros(n), np.full(n, 4.0)
+    for _ in range(60):
+        mid = 0.5 * (lo + hi)
+        ok = fe.valid(fe.centre + fe.scale * mid[:, None] * u)
+        lo, hi = np.where(ok, mid, lo), np.where(ok, hi, mid)
+    return fe.centre + fe.scale * (fraction * lo)[:, None] * u
+
+
+# a fisheye whose tangential terms move the rays near 90 degrees: the radial start (which ignores
+# them) lands beyond the domain for about half the directions
+TANGENTIAL_WIDE = FisheyeModel([2.0, -0.02, 0.01, -0.008], centre=(320.0, 240.0), scale=400.0, radial=1,
+                               tangential=True)
+
+
+@pytest.mark.parametrize("fraction", [0.99, 0.999, 0.9999])
+def test_fisheye_distort_converges_where_the_radial_start_is_beyond_the_domain(fraction):
+    fe = TANGENTIAL_WIDE
+    q = _edge_points(fe, fraction)
+    t = fe.undistort(q)
+    assert np.isfinite(t).all()
+    assert (~fe.valid(fe._radial_start(t))).sum() > 100
+    info = fe.distort_info(t)
+    assert info.converged.all()
+    np.testing.assert_allclose(info.q, q, rtol=0, atol=1e-8)
+
+
+def test_newton_next_to_a_pole_is_not_taken_for_a_root():
+    """Started at the domain's edge (the stretch of the map ~1e20 there), a point far from its root
+    must not pass the stretch-relaxed convergence test: it converges to the root or is reported."""
+    fe = TANGENTIAL_WIDE
+    q = _edge_points(fe, 0.99)
+    t = fe.undistort(q)
+    start = _edge_points(fe, 1.0)
+    assert fe.valid(start).all()
+    info = invert(fe.forward_dq, t, start)
+    ok = info.converged
+    assert ok.sum() > len(q) // 2
+    np.testing.assert_allclose(fe.forward(info.q[ok]), t[ok], rtol=1e-6, atol=0)
+    np.testing.assert_allclose(info.q[ok], q[ok], rtol=0, atol=1e-8)
 
 
 # ---------------------------------------------------------------------------- closed-form starts

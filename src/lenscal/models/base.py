@@ -52,6 +52,12 @@ def _finite_rows(a):
     return np.isfinite(a[:, 0]) & np.isfinite(a[:, 1])
 
 
+# the relaxed convergence test's ceiling, relative to the target's norm (px/px): next to a pole of
+# ``forward`` (a fisheye's 90 degrees) the stretch is astronomic and the residual/stretch test holds
+# far from the root; a residual this small against the target means a converged point
+RELATIVE_TOL = 1e-7
+
+
 def invert(forward, target, q0=None, *, tol=1e-10, max_iter=60) -> InverseResult:
     """Solve ``forward(q) = target`` per point by damped Newton.
 
@@ -59,10 +65,10 @@ def invert(forward, target, q0=None, *, tol=1e-10, max_iter=60) -> InverseResult
     step when it lowers its residual, else the step is quartered (up to 15 times, down to 2^-30 of
     the Newton step; each try is one evaluation on the points that need it); a point whose
     residual cannot be lowered is given up. A point converges when its residual is below ``tol``
-    pixels (times the stretch of ``forward`` over 10 where it exceeds 10) at a root where
-    ``forward`` preserves orientation (det and trace of its Jacobian > 0; a
-    root beyond a fold of a distortion model is spurious); the others are reported (``converged``
-    False, NaN), never silently returned.
+    pixels (times the stretch of ``forward`` over 10 where it exceeds 10, but at most
+    :data:`RELATIVE_TOL` of the target's norm) at a root where ``forward`` preserves orientation
+    (det and trace of its Jacobian > 0; a root beyond a fold of a distortion model is spurious);
+    the others are reported (``converged`` False, NaN), never silently returned.
     """
     t = np.asarray(target, dtype=float)
     q = t.copy() if q0 is None else np.array(q0, dtype=float)
@@ -81,10 +87,12 @@ def invert(forward, target, q0=None, *, tol=1e-10, max_iter=60) -> InverseResult
         while idx.size:
             # converged: the residual below tol, relaxed where forward stretches by more than 10x
             # (near a fisheye's 90 degrees dF/dq reaches 1e5: there the residual cannot reach tol in
-            # floating point, while the point itself is within tol / 10 of the root)
+            # floating point, while the point itself is within tol / 10 of the root), but never
+            # beyond RELATIVE_TOL of the target: next to a pole the linearisation says nothing
             a, b, c, d = J[:, 0, 0], J[:, 0, 1], J[:, 1, 0], J[:, 1, 1]
             stretch = np.maximum(np.maximum(np.abs(a), np.abs(b)), np.maximum(np.abs(c), np.abs(d)))
-            done = err < tol * np.maximum(1.0, stretch / 10)
+            relaxed = np.minimum(tol * stretch / 10, RELATIVE_TOL * np.hypot(ta[:, 0], ta[:, 1]))
+            done = err < np.maximum(tol, relaxed)
             if done.any():
                 # a root where forward is not orientation-preserving lies beyond a fold: not a solution
                 conv[idx[done & _orientation_preserving(J)]] = True

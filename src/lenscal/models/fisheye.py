@@ -201,11 +201,31 @@ class FisheyeModel(ComponentMajorModel):
         """The distort direction by Newton (see :func:`~lenscal.models.base.invert`), started by
         default at the radial inverse: ``theta = atan(m r_p)/m`` from the ideal radius, ``r``
         from ``theta(r) = theta`` by a few 1-D Newton steps (tangential terms ignored), so the
-        start is inside the validity domain even where the ideal point itself is not."""
+        start is inside the validity domain even where the ideal point itself is not. With the
+        tangential terms, which move a point's ray, a start that lands beyond the domain (a ray
+        within a degree or so of 90) is pulled towards the centre to the domain's edge
+        (:meth:`_inside_start`; a given start ``q0`` too): from there Newton converges; from
+        beyond it, it cannot start."""
         if q0 is None:
-            t = check_points(target, "target")
-            q0 = self._radial_start(t)
-        return super().inverse_info(target, q0, **kw)
+            q0 = self._radial_start(check_points(target, "target"))
+        return super().inverse_info(target, self._inside_start(np.asarray(q0, dtype=float)), **kw)
+
+    def _inside_start(self, q0, steps=40):
+        """``q0`` (N, 2) with every finite point beyond the domain moved along its line to the
+        centre to the farthest place where the model is defined (bisection on the fraction of its
+        offset from the centre, ``steps`` halvings; the centre itself is always inside)."""
+        bad = np.flatnonzero(np.all(np.isfinite(q0), axis=1) & ~self.valid(q0))
+        if not bad.size:
+            return q0
+        q0 = q0.copy()
+        d = q0[bad] - self.centre
+        lo, hi = np.zeros(len(bad)), np.ones(len(bad))
+        for _ in range(steps):
+            mid = 0.5 * (lo + hi)
+            ok = self.valid(self.centre + mid[:, None] * d)
+            lo, hi = np.where(ok, mid, lo), np.where(ok, hi, mid)
+        q0[bad] = self.centre + lo[:, None] * d
+        return q0
 
     def _radial_start(self, t):
         S, c = self.scale, self.centre
