@@ -16,7 +16,7 @@ from ..errors import EstimationError, InputError
 from ..observations import Observations
 from ..uncertainty import convex_hull
 from .._checks import check_int
-from ..models.one_to_one import check_one_to_one
+from ..models.one_to_one import check_one_to_one, field_of_view_warning
 from .common import (add_field_uncertainty, finish, fit_full, fit_summary, initial_model, model_config,
                      model_template, pinhole_start, record_refinement)
 from .common import refine as refine_stage
@@ -175,6 +175,7 @@ def hmldc(obs: Observations, *, model="auto", radial=None, tangential=None, pris
                             f"`outliers=\"keep\"` keeps them")
         obs = without(obs, mask) if mask.any() else obs
     diag["one_to_one"] = one.to_dict()
+    warnings.extend(w for w in [field_of_view_warning(one)] if w)
     diag["distortion_fit"]["scale_during_fit"] = float(rf.model.scale[0])
     if warnings:
         diag["warnings"] = warnings

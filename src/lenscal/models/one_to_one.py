@@ -25,7 +25,7 @@ import numpy as np
 
 from .base import _finite_rows
 
-__all__ = ["OneToOne", "check_one_to_one", "image_region"]
+__all__ = ["OneToOne", "check_one_to_one", "image_region", "field_of_view_warning"]
 
 GRID_POINTS = 80_000
 FAR = 5.0
@@ -41,7 +41,8 @@ class OneToOne:
     (not an error by itself); ``fold_fraction``: part inside the domain where the determinant is
     not positive; ``max_roundtrip_px``: largest ``|distort(undistort(q)) - q|`` inside the domain
     (inf where the inverse did not converge); ``region``: where the failures are, or None;
-    ``reason``: one line, or None when ``ok``.
+    ``reason``: one line, or None when ``ok``; ``outside_region``: where the image is beyond the
+    field of view (:func:`image_region`), or None.
     """
 
     ok: bool
@@ -52,6 +53,7 @@ class OneToOne:
     max_roundtrip_px: float
     region: str | None
     reason: str | None
+    outside_region: str | None = None
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -164,4 +166,16 @@ def _check(model, image_size, observed, tol, n_points, n_roundtrip) -> OneToOne:
     if reasons:
         reason = "; ".join(reasons) + (f", in {where}" if where else "")
     return OneToOne(ok=not reasons, grid_step_px=float(step), n_points=int(n), outside_fraction=float(outside.mean()),
-                    fold_fraction=float(fold.mean()), max_roundtrip_px=max_rt, region=where, reason=reason)
+                    fold_fraction=float(fold.mean()), max_roundtrip_px=max_rt, region=where, reason=reason,
+                    outside_region=image_region(U[outside], V[outside], image_size) if outside.any() else None)
+
+
+def field_of_view_warning(one: OneToOne) -> str | None:
+    """The warning for a model whose field of view ends inside the image (``one`` from
+    :func:`check_one_to_one`), or None when every pixel has a ray."""
+    if not one.outside_fraction > 0:
+        return None
+    return (f"the model has no ray for {100 * one.outside_fraction:.3g}% of the image, in {one.outside_region}: its field "
+            f"of view ends there (rays at 90 degrees from its axis or beyond); undistorted images cannot show that part "
+            f"and the exports cannot carry it. On a circular fisheye that is the dark border around the image "
+            f"circle; where the lens does see, views with the board there would extend the model")
