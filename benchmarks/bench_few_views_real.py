@@ -34,7 +34,7 @@ import lenscal.methods.residual  # noqa: F401 - binds its own MIN_CV_VIEWS now: 
 import lenscal.methods.select as select
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from bench_heldout_real import OPENCV, _project, fit_fisheye, fit_lenscal, fit_opencv, view_pose  # noqa: E402
+from bench_heldout_real import OPENCV, fit_fisheye, fit_lenscal, fit_opencv, heldout_squared_errors  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 OPENCV_METHODS = {"cv5": fit_opencv(OPENCV["cv5"]), "cv-rational": fit_opencv(OPENCV["cv-rational"]),
@@ -44,15 +44,7 @@ LENSCAL_METHODS = {"default": fit_lenscal({}), "paper": fit_lenscal({"radial": 2
 
 def heldout_rms(obs, fit, train, test):
     """Pooled held-out RMS px of ``fit`` trained on views ``train``, posed on views ``test``."""
-    K, undistort, distort = fit(obs.subset(train))
-    p3_all = obs.board.object_points()
-    d2 = []
-    for j in test:
-        v = obs.views[j]
-        q, p3 = v.corners[v.valid], p3_all[v.valid]
-        rvec, tvec = view_pose(K, undistort, distort, p3, q)
-        d2.append(np.sum((distort(_project(K, rvec, tvec, p3)) - q) ** 2, axis=1))
-    d2 = np.concatenate(d2)
+    d2 = heldout_squared_errors(obs, *fit(obs.subset(train)), test)
     return float(np.sqrt(np.mean(d2))) if np.all(np.isfinite(d2)) else float("nan")
 
 

@@ -84,12 +84,24 @@ def view_pose(K, undistort, distort, p3, q):
     return sol.x[:3], sol.x[3:]
 
 
+def heldout_squared_errors(obs, K, undistort, distort, views):
+    """Squared reprojection errors px^2 of every corner of ``views`` (indices), each view posed by
+    :func:`view_pose` with the fitted model (K, undistort, distort)."""
+    p3_all = obs.board.object_points()
+    d2 = []
+    for j in views:
+        v = obs.views[j]
+        q, p3 = v.corners[v.valid], p3_all[v.valid]
+        rvec, tvec = view_pose(K, undistort, distort, p3, q)
+        d2.append(np.sum((distort(_project(K, rvec, tvec, p3)) - q) ** 2, axis=1))
+    return np.concatenate(d2)
+
+
 def heldout_rms(obs, fit, folds=4) -> dict:
     """Held-out RMS of ``fit(obs_train) -> (K, undistort_fn, distort_fn)`` on ``obs``: fold i =
     views i, i+folds, ...; each held-out view's pose by :func:`view_pose`; RMS pooled over all
     held-out corners. Returns rms_px, n_corners, fold_rms_px, fit_seconds (per fold), failed
     (None or the first failure's reason)."""
-    p3_all = obs.board.object_points()
     sq, n, fold_rms, secs = 0.0, 0, [], []
     idx = np.arange(len(obs.views))
     for i in range(folds):
@@ -100,14 +112,7 @@ def heldout_rms(obs, fit, folds=4) -> dict:
             t0 = time.perf_counter()
             K, und, dist = fit(obs.subset(train.tolist()))
             secs.append(time.perf_counter() - t0)
-            d2 = []
-            for j in test:
-                v = obs.views[j]
-                ok = v.valid
-                q, p3 = v.corners[ok], p3_all[ok]
-                rvec, tvec = view_pose(K, und, dist, p3, q)
-                d2.append(np.sum((dist(_project(K, rvec, tvec, p3)) - q) ** 2, axis=1))
-            d2 = np.concatenate(d2)
+            d2 = heldout_squared_errors(obs, K, und, dist, test)
             if not np.all(np.isfinite(d2)):
                 raise RuntimeError(f"{int((~np.isfinite(d2)).sum())} held-out corners could not be distorted")
         except Exception as e:  # noqa: BLE001 - a failed fit is a result of the benchmark
