@@ -2,6 +2,7 @@
 conversion of the paper's polynomial model and its honestly reported error."""
 import json
 import os
+from types import SimpleNamespace
 
 import cv2
 import numpy as np
@@ -10,8 +11,8 @@ import pytest
 from lenscal.calibration import Calibration
 from lenscal.models import OpenCVModel
 from lenscal.errors import EstimationError, InputError
-from lenscal.export import (OpenCVConversion, _num, best_conversion, convert_to_opencv, export_json, export_opencv,
-                            export_ros, write_export)
+from lenscal.export import (OpenCVConversion, _header_comments, _num, best_conversion, convert_to_opencv, export_json,
+                            export_opencv, export_ros, export_warning, write_export)
 from lenscal.remap import undistort_maps
 from lenscal.evaluation.synthetic import truth_model
 
@@ -336,3 +337,23 @@ def test_best_conversion_prefers_the_faithful_model_that_strays_least_outside_th
     assert best_conversion(soft, "opencv", conversions=table)[0] is table[12]  # the tilt within 5 %: the simpler
     table[14] = _fake_conversion(14, 0.2, 0.7, 1.9)
     assert best_conversion(soft, "opencv", conversions=table)[0] is table[14]
+
+
+def test_the_warning_is_for_an_unfaithful_export_only_and_names_the_residual_field(soft):
+    calib = soft[0]
+    faithful = _fake_conversion(12, 0.06, 0.45, 0.2)  # off by more than 0.1 px at worst, faithful still
+    assert faithful.faithful and export_warning(calib, faithful) is None
+    assert "WARNING" not in "\n".join(_header_comments(calib, faithful))
+    for conv in (_fake_conversion(12, 0.13, 0.29, 0.2), _fake_conversion(12, 0.05, 0.6, 0.2)):
+        assert not conv.faithful
+        w = export_warning(calib, conv)
+        assert f"off by {conv.board_rms_px:.3g} px RMS, up to {conv.board_max_px:.3g} px, inside the boards' hull" in w
+        assert "residual field" not in w
+        assert f"# WARNING: {w}" in _header_comments(calib, conv)
+    # lenscal's residual field is what no OpenCV model carries: the warning says so, and how to do without
+    spline = SimpleNamespace(distortion=SimpleNamespace(name="spline"))
+    w = export_warning(spline, _fake_conversion(14, 0.115, 0.287, 0.13))
+    assert "residual field" in w and "--residual none" in w
+    # without poses the whole image is what counts
+    no_hull = OpenCVConversion(faithful.model, faithful.camera_matrix, (640, 480), 0.3, 0.9, 0.5, False, 100)
+    assert not no_hull.faithful and "over the image" in export_warning(calib, no_hull)

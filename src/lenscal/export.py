@@ -35,13 +35,12 @@ from .errors import EstimationError, InputError
 from .methods.fit import fit_closed_form, fit_pairs
 
 __all__ = ["OpenCVConversion", "convert_to_opencv", "best_conversion", "boards_region", "export_opencv", "export_ros",
-           "export_json", "write_export", "EXPORT_FORMATS", "EXPORT_CANDIDATES", "ROS_MODELS"]
+           "export_json", "write_export", "export_warning", "EXPORT_FORMATS", "EXPORT_CANDIDATES", "ROS_MODELS"]
 
 EXPORT_FORMATS = ("opencv", "ros", "json")
 _N_OPENCV = (4, 5, 8, 12, 14)
-_WARN_PX = 0.1  # a conversion worse than this gets a WARNING line in the exported file
 FAITHFUL_RMS_PX = 0.1  # an export reproduces the model inside the boards' hull to this RMS ...
-FAITHFUL_MAX_PX = 0.5  # ... and this maximum (px, distorted image)
+FAITHFUL_MAX_PX = 0.5  # ... and this maximum (px, distorted image); else the file gets a WARNING line
 # the LM fits of the rational (and tilted) models: a coefficient of magnitude k costs as much as
 # RIDGE_PX * k px RMS of conversion error (:func:`lenscal.methods.fit.fit_pairs`): without it the
 # nearly degenerate numerator / denominator pair ran to 1e7-1e11 for 0.005 px (opencsp)
@@ -101,6 +100,14 @@ class OpenCVConversion:
     def label(self) -> str:
         return ("cv2.fisheye 4-coefficient" if self.kind == "fisheye"
                 else f"OpenCV {self.n}-coefficient")
+
+    @property
+    def faithful(self) -> bool:
+        """Does it reproduce the calibration to :data:`FAITHFUL_RMS_PX` RMS and
+        :data:`FAITHFUL_MAX_PX` max inside the boards' hull (over the image without poses)?"""
+        rms, mx = ((self.board_rms_px, self.board_max_px) if self.board_rms_px is not None
+                   else (self.rms_px, self.max_px))
+        return bool(np.isfinite(rms) and np.isfinite(mx) and rms <= FAITHFUL_RMS_PX and mx <= FAITHFUL_MAX_PX)
 
     def error_dict(self) -> dict:
         return {"rms": self.rms_px, "max": self.max_px, "max_ideal": self.max_ideal_px, "exact": self.exact,
@@ -466,11 +473,7 @@ def _preferred(candidates):
         v = c.board_rms_px if c.board_rms_px is not None else c.rms_px
         return v if np.isfinite(v) else np.inf
 
-    def faithful(c):
-        mx = c.board_max_px if c.board_rms_px is not None else c.max_px
-        return inside(c) <= FAITHFUL_RMS_PX and np.isfinite(mx) and mx <= FAITHFUL_MAX_PX
-
-    good = [c for c in candidates if faithful(c)]
+    good = [c for c in candidates if c.faithful]
     if good:
         fewest = min(c.unsolved for c in good)
         good = [c for c in good if c.unsolved <= fewest + 0.01 * c.pixels]
@@ -520,6 +523,23 @@ def _seq(values) -> str:
     return "[ " + ", ".join(_num(v) for v in np.ravel(values)) + " ]"
 
 
+def export_warning(calib: Calibration, conv: OpenCVConversion) -> str | None:
+    """One line for an export that does not reproduce ``calib`` faithfully
+    (:attr:`OpenCVConversion.faithful`), naming what it cannot carry; None when it does."""
+    if conv.faithful:
+        return None
+    where = "inside the boards' hull" if conv.board_rms_px is not None else "over the image"
+    rms, mx = ((conv.board_rms_px, conv.board_max_px) if conv.board_rms_px is not None else (conv.rms_px, conv.max_px))
+    line = (f"the {conv.label} model is off by {rms:.3g} px RMS, up to {mx:.3g} px, {where} (faithful: at most "
+            f"{FAITHFUL_RMS_PX:g} px RMS and {FAITHFUL_MAX_PX:g} px max): use the lenscal model (json) where accuracy "
+            f"matters")
+    if calib.distortion.name == "spline":
+        line += ("; no OpenCV model carries lenscal's residual field (the spline on top of the parametric model): "
+                 "`lenscal calibrate --residual none` fits the parametric model alone, which an export may carry "
+                 "(its conversion error is printed)")
+    return line
+
+
 def _header_comments(calib, conv):
     w, h = calib.image_size
     lines = [f"# lenscal calibration, method {calib.method or 'unknown'}, image {w}x{h} (pixel (0,0) = centre "
@@ -530,10 +550,9 @@ def _header_comments(calib, conv):
     if not conv.exact:
         lines.append("# conversion error measured at every pixel: |D_opencv(U_lenscal(q)) - q| (distorted px), inside "
                      "the boards' hull (board_*) and over the image; max_ideal = max |U_opencv(q) - U_lenscal(q)|")
-        worst = conv.board_max_px if conv.board_max_px is not None else conv.max_px
-        if worst > _WARN_PX:
-            lines.append(f"# WARNING: this OpenCV model is off by up to {worst:.3g} px where the boards were; "
-                         "use the lenscal model (json) where accuracy matters")
+        warning = export_warning(calib, conv)
+        if warning:
+            lines.append(f"# WARNING: {warning}")
     if conv.unsolved:
         lines.append(f"# {conv.unsolved} pixels could not be compared (beyond a model's field of view, or not "
                      "invertible there)")

@@ -15,7 +15,7 @@ __all__ = ["register_cli", "undistort_files", "conversion_lines"]
 
 def _cmd_export(args) -> int:
     from ..calibration import load_model
-    from ..export import write_export
+    from ..export import export_warning, write_export
     calib = load_model(args.model)
     out = args.output or f"{Path(args.model).with_suffix('')}.{ {'opencv': 'yaml', 'ros': 'yaml', 'json': 'json'}[args.format] }"
     options = {}
@@ -34,6 +34,9 @@ def _cmd_export(args) -> int:
     conv = write_export(calib, args.format, out, **options)
     if conv is not None:
         print(f"wrote the {conv.label} model: conversion error " + conv.describe(), file=sys.stderr)
+        warning = export_warning(calib, conv)
+        if warning:
+            print(f"warning: {warning}", file=sys.stderr)
     print(f"wrote {out}", file=sys.stderr)
     return 0
 

@@ -142,7 +142,7 @@ def run_output_dir(args, obs, failures, calib) -> int:
     from ..calibration import save_model
     from ..images import image_files, view_names
     from ..evaluation import test_error
-    from ..export import ROS_MODELS, best_conversion, write_export
+    from ..export import ROS_MODELS, best_conversion, export_warning, write_export
     from ..observations import save_observations
     from ..remap import undistort_maps
     out = Path(args.output_dir)
@@ -218,6 +218,10 @@ def run_output_dir(args, obs, failures, calib) -> int:
         p("OpenCV export (opencv.yaml): conversion error " + conv.describe())
         p("ROS export (ros.yaml, " + ROS_MODELS[conv_ros.n if conv_ros.n != 4 else 5] + "): conversion error "
           + conv_ros.describe())
+        for name, c in (("opencv.yaml", conv), ("ros.yaml", conv_ros)):
+            warning = export_warning(calib, c)
+            if warning:
+                p(f"warning: {name}: {warning}")
     else:
         p("OpenCV/ROS exports: not written (the model has no camera matrix)")
     p(f"undistorted {n_und} of {n_img} images ({maps.valid_fraction:.1%} of output pixels have a source)")

@@ -709,7 +709,7 @@ def _section_model(c):
 
 
 def _section_exports(c, conversions=None):
-    from ..export import EXPORT_CANDIDATES, ROS_MODELS, best_conversion
+    from ..export import EXPORT_CANDIDATES, ROS_MODELS, best_conversion, export_warning
     calib, size = c.calib, c.size
     if not _has_K(calib):
         return _note("The model has no camera matrix K: it can only be exported as lenscal JSON "
@@ -745,9 +745,9 @@ def _section_exports(c, conversions=None):
                  f"Red: above {_WARN_CONVERSION_PX} px.")
     best = conv.board_max_px if conv.board_max_px is not None else conv.max_px
     c.facts["export_max"] = best
-    if best > _WARN_CONVERSION_PX:
-        c.warnings.append(f"the OpenCV export differs from this model by up to {best:.2g} px where the boards were; "
-                          "use the lenscal model where that matters")
+    warning = export_warning(calib, conv)
+    if warning:
+        c.warnings.append(f"OpenCV export: {warning}")
     if not conv.exact:
         q, (ny, nx) = _map_grid(size, 81)
         e = np.hypot(*(conv.model.forward(calib.undistort(q)) - q).T)
