@@ -557,3 +557,25 @@ def test_model_section_shows_the_model_spread(page, calib):
         assert 'alt="model spread"' in page  # the map of the farthest member
     else:
         assert "no other model fitted in full predicts held-out views" in text
+
+
+def test_a_model_whose_field_of_view_ends_inside_the_image_is_shown_so_not_as_a_fold():
+    """A lens with rays beyond 90 degrees in the image's corners (tests/test_one_to_one.py): the
+    distortion section counts the pixels with no ray, greys them in the figure and keeps its colour
+    scale to the 95th percentile; it does not call them a fold; the calibration's field-of-view
+    warning is on the page."""
+    import html
+    import warnings
+
+    from lenscal.models import FisheyeModel
+    truth = FisheyeModel([2.0, -0.02, 0.0], centre=(320.0, 240.0), scale=400.0, radial=2)
+    sim = simulate("hard", 0.1, rng=0, distortion=truth, focal=200.0, n_train=8, n_test=0)
+    calib = hmldc(sim.train)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # no raw numpy warning (e.g. all image corners without a ray)
+        text = html.unescape(make_report(calib, sim.train))
+    assert re.search(r"grid pixels with no ray \(beyond the model's field of view; grey in the figure\)"
+                     r"</td><td>[1-9]\d* of \d+", text)
+    assert "the model cannot be inverted at" not in text and "fold of the" not in text
+    assert "the model has no ray for" in text
+    assert "The colour scale stops at" in text and "the 95th percentile" in text

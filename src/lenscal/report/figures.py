@@ -218,15 +218,22 @@ def _fig_distortion(calib, size, unc):
     finite = np.isfinite(mag)
     if finite.any():
         from matplotlib.ticker import MaxNLocator
-        mm = np.ma.masked_invalid(mag)
-        levels = MaxNLocator(nbins=10).tick_values(0, float(mag[finite].max()))
-        cf = ax.contourf(U, V, mm, levels=levels, cmap="magma_r", alpha=0.85)
+        top = float(mag[finite].max())
+        # a wide lens's displacement grows without bound towards 90 degrees: the scale then stops at
+        # the 95th percentile (the rest in the top colour), else the whole field is one pale colour
+        p95 = float(np.percentile(mag[finite], 95))
+        shown = p95 if top > 4 * p95 else top
+        mm = np.ma.masked_invalid(np.minimum(mag, shown))
+        levels = MaxNLocator(nbins=10).tick_values(0, shown)
+        cf = ax.contourf(U, V, mm, levels=levels, cmap="magma_r", alpha=0.85, extend="max" if shown < top else "neither")
         cs = ax.contour(U, V, mm, levels=levels[1:-1], colors="k", linewidths=0.5)
         ax.clabel(cs, fmt="%g px", fontsize=7)
-        fig.colorbar(cf, ax=ax, shrink=0.8, label="|U(q) - q| (px)")
-        stats.update(max=float(mag[finite].max()), mean=float(mag[finite].mean()),
-                     corner=float(np.nanmax(mag[[0, 0, -1, -1], [0, -1, 0, -1]])),
-                     centre_img=float(mag[nyf // 2, nxf // 2]))
+        fig.colorbar(cf, ax=ax, shrink=0.8, label="|U(q) - q| (px)" + (f", above {shown:.3g} in the top colour"
+                                                                      if shown < top else ""))
+        corners = mag[[0, 0, -1, -1], [0, -1, 0, -1]]
+        stats.update(max=top, mean=float(mag[finite].mean()),
+                     corner=float(corners[np.isfinite(corners)].max()) if np.isfinite(corners).any() else None,
+                     centre_img=float(mag[nyf // 2, nxf // 2]), scale_top=shown)
         amag = np.hypot(*da[oka].T)
         cell = (w - 1) / (nxa - 1)
         if amag.size and amag.max() > 0:
@@ -238,6 +245,9 @@ def _fig_distortion(calib, size, unc):
         ax.quiver(qa[oka, 0], qa[oka, 1], da[oka, 0], da[oka, 1], angles="xy", scale_units="xy",
                   scale=1.0 / exag, color="#1f4e99", width=0.0022)
         stats["arrow_scale"] = exag
+    if not finite.all():  # no ray there (beyond the model's field of view) or no inverse: grey
+        ax.contourf(U, V, (~finite).astype(float), levels=[0.5, 1.5], colors=["#bbbbbb"])
+        ax.fill([], [], color="#bbbbbb", label="no ray (beyond the model's field of view) or no inverse")
     m = calib.distortion
     c = m.centre
     ic = ((w - 1) / 2.0, (h - 1) / 2.0)

@@ -246,11 +246,15 @@ def _section_distortion(c):
     c.facts["max_distortion"] = st.get("max")
     out = _note(f"Displacement <i>U</i>(q) &minus; q from a captured pixel q to its ideal (undistorted) pixel, over "
                 f"the whole {w}x{h} image ({_esc(m.name)} model, closed form in the {_esc(m.closed_form)} "
-                f"direction). Contours: magnitude in px; arrows: the displacement, x{st.get('arrow_scale', 1):g}.")
+                f"direction). Contours: magnitude in px; arrows: the displacement, x{st.get('arrow_scale', 1):g}."
+                + (f" The colour scale stops at {st['scale_top']:.3g} px, the 95th percentile (the largest is "
+                   f"{st['max']:.3g} px: towards the edge of a wide lens's field of view the displacement grows "
+                   f"without bound)." if _isnum(st.get("scale_top")) and st["scale_top"] < st["max"] else ""))
     out += _fig_html(fig, "distortion field",
                      "Distortion magnitude (contours, px) and displacement arrows; green +: distortion centre "
                      "(with its 3&sigma; ellipse when the uncertainty is known), x: image centre, circle: "
-                     "principal point of K.")
+                     "principal point of K; grey: pixels where the model has no ray (beyond its field of view) "
+                     "or cannot be inverted.")
     rows = [["largest displacement in the image", _f(st.get("max"), ".4g", "px")],
             ["largest at an image corner", _f(st.get("corner"), ".4g", "px")],
             ["mean over the image", _f(st.get("mean"), ".4g", "px")]]
@@ -265,11 +269,14 @@ def _section_distortion(c):
     if _has_K(c.calib):
         dpp = m.centre - np.asarray(c.calib.camera_matrix)[:2, 2]
         rows.append(["offset from the principal point (cx, cy)", f"({dpp[0]:+.2f}, {dpp[1]:+.2f})&nbsp;px"])
-    if st.get("failed"):
+    if st.get("failed") and m.closed_form == "undistort":  # its own rule: no ray there (the warning says so)
+        rows.append(["grid pixels with no ray (beyond the model's field of view; grey in the figure)",
+                     f"{st['failed']} of {st['points']}"])
+    elif st.get("failed"):
         rows.append(["grid pixels where the model could not be inverted",
                      f'<span class="bad">{st["failed"]} of {st["points"]}</span>'])
         c.warnings.append(f"the model cannot be inverted at {st['failed']} of {st['points']} grid pixels of the "
-                          "image (beyond a fold of the polynomial?)")
+                          "image (beyond a fold of the model?)")
     return out + _table(["distortion", "value"], rows)
 
 
