@@ -102,11 +102,17 @@ class OpenCVConversion:
                 else f"OpenCV {self.n}-coefficient")
 
     @property
+    def region_errors(self) -> tuple[float, float]:
+        """(RMS, max) px where the export must be faithful: inside the boards' hull, or over the
+        image when the calibration holds no poses."""
+        return ((self.board_rms_px, self.board_max_px) if self.board_rms_px is not None
+                else (self.rms_px, self.max_px))
+
+    @property
     def faithful(self) -> bool:
         """Does it reproduce the calibration to :data:`FAITHFUL_RMS_PX` RMS and
-        :data:`FAITHFUL_MAX_PX` max inside the boards' hull (over the image without poses)?"""
-        rms, mx = ((self.board_rms_px, self.board_max_px) if self.board_rms_px is not None
-                   else (self.rms_px, self.max_px))
+        :data:`FAITHFUL_MAX_PX` max in :attr:`region_errors`' region?"""
+        rms, mx = self.region_errors
         return bool(np.isfinite(rms) and np.isfinite(mx) and rms <= FAITHFUL_RMS_PX and mx <= FAITHFUL_MAX_PX)
 
     def error_dict(self) -> dict:
@@ -470,7 +476,7 @@ def best_conversion(calib: Calibration, fmt: str = "opencv", *, conversions=None
 def _preferred(candidates):
     """The rule of :func:`best_conversion` over ``candidates`` (simplest first)."""
     def inside(c):
-        v = c.board_rms_px if c.board_rms_px is not None else c.rms_px
+        v = c.region_errors[0]
         return v if np.isfinite(v) else np.inf
 
     good = [c for c in candidates if c.faithful]
@@ -499,7 +505,7 @@ def _conversion_for(calib, coefficients, conversion, max_error_px, allowed=_N_OP
     if conversion.n not in allowed:
         raise InputError(f"this format takes {' or '.join(map(str, allowed))} distortion coefficients, "
                          f"the conversion has {conversion.n}")
-    worst = conversion.board_max_px if conversion.board_max_px is not None else conversion.max_px
+    worst = conversion.region_errors[1]
     if max_error_px is not None and not worst <= float(max_error_px):
         raise EstimationError(f"the {conversion.label} model differs from the calibration by up to {worst:.3g} px "
                               f"(more than max_error_px={max_error_px}); use the lenscal model (json)")
@@ -529,7 +535,7 @@ def export_warning(calib: Calibration, conv: OpenCVConversion) -> str | None:
     if conv.faithful:
         return None
     where = "inside the boards' hull" if conv.board_rms_px is not None else "over the image"
-    rms, mx = ((conv.board_rms_px, conv.board_max_px) if conv.board_rms_px is not None else (conv.rms_px, conv.max_px))
+    rms, mx = conv.region_errors
     line = (f"the {conv.label} model is off by {rms:.3g} px RMS, up to {mx:.3g} px, {where} (faithful: at most "
             f"{FAITHFUL_RMS_PX:g} px RMS and {FAITHFUL_MAX_PX:g} px max): use the lenscal model (json) where accuracy "
             f"matters")

@@ -735,7 +735,7 @@ def _section_exports(c, conversions=None):
         if isinstance(cv, str):
             rows.append([_esc(str(n)), where, "&mdash;", "&mdash;", "&mdash;", "&mdash;", _esc(cv)])
             continue
-        bmax = cv.board_max_px if cv.board_max_px is not None else cv.max_px
+        bmax = cv.region_errors[1]
         bad = bmax > _WARN_CONVERSION_PX
         rows.append([_esc(cv.label) + (f" ({' '.join(cv.model.param_names)})"), where,
                      _f(cv.board_rms_px, ".3g"),
@@ -750,7 +750,7 @@ def _section_exports(c, conversions=None):
                  f"inside the boards ({', '.join(map(str, EXPORT_CANDIDATES['opencv']))} for OpenCV, "
                  f"{', '.join(map(str, EXPORT_CANDIDATES['ros']))} for ROS). The lenscal JSON model is exact. "
                  f"Red: above {_WARN_CONVERSION_PX} px.")
-    best = conv.board_max_px if conv.board_max_px is not None else conv.max_px
+    best = conv.region_errors[1]
     c.facts["export_max"] = best
     warning = export_warning(calib, conv)
     if warning:
