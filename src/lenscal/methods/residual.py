@@ -25,7 +25,8 @@ from ..models.one_to_one import check_one_to_one
 from .common import refine
 from .fit import fit_closed_form
 from .refine import FullRefinement
-from .select import K_SE, MIN_CV_VIEWS, _folds, _prior_terms, _score_family, _view_blocks, describe, sum_se
+from .candidates import chunked_view_blocks, describe, prior_terms, score_family, sum_se, view_folds
+from .select import K_SE, MIN_CV_VIEWS
 
 __all__ = ["default_cells", "fit_residual_field", "heldout_field", "try_residual_field", "SMOOTH_LADDER"]
 
@@ -141,13 +142,13 @@ def heldout_field(obs, rf, smooths=SMOOTH_LADDER):
     if not c.get("free_base"):  # the base's coefficients refitted without each view too (else they leak it)
         c["free_base"] = True
         m = SplineModel(np.concatenate([c["base_coeffs"], m.coeffs]), centre=m.centre, scale=m.scale, **c)
-    vb = _view_blocks(obs, m, rf)  # chunked over the views, as the selection's
+    vb = chunked_view_blocks(obs, m, rf)  # chunked over the views, as the selection's
     names = vb.names
     K = rf.K
     x = np.concatenate([[K[0, 0], K[1, 1], K[0, 2], K[1, 2]], m.theta])
     weight = (rf.diagnostics.get("centre_prior") or {}).get("weight") or 0.0
-    Ap, bp = _prior_terms(names, x, weight)
-    fold_of, n_folds = _folds(len(obs))
+    Ap, bp = prior_terms(names, x, weight)
+    fold_of, n_folds = view_folds(len(obs))
     out = {}
     for s in smooths:
         E = SplineModel(m.coeffs, centre=m.centre, scale=m.scale, **dict(m.config, smooth=s)).penalty_matrix()
@@ -160,9 +161,9 @@ def heldout_field(obs, rf, smooths=SMOOTH_LADDER):
 
 def _base_heldout(obs, rf):
     """The base model's held-out energies per view, as the selection scores it."""
-    fold_of, n_folds = _folds(len(obs))
+    fold_of, n_folds = view_folds(len(obs))
     m = rf.model
-    scores = _score_family(obs, rf, m.name, fold_of, n_folds, True)
+    scores = score_family(obs, rf, m.name, fold_of, n_folds, True)
     key = (m.name, tuple(sorted(m.config.items())))
     return scores[key].heldout_sse
 
