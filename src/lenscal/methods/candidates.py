@@ -22,6 +22,8 @@ from .refine import ViewBlocks, view_blocks
 __all__ = ["RICHEST", "BASE_MEMBER", "BLOCK_ENTRIES", "ladder", "neighbours", "describe", "Candidate", "view_folds",
            "embed", "prior_terms", "chunked_view_blocks", "score_family", "sum_se"]
 
+# the richest member of each family: every member is nested in it, and the scores are taken from its
+# normal equations (:func:`score_family`)
 RICHEST = {"polynomial": {"radial": 6, "tangential": True, "prism": True},
            "rational": {"num": 3, "den": 3, "tangential": True, "prism": True},
            "fisheye": {"radial": 4, "tangential": True}}
