@@ -315,8 +315,9 @@ def select_model(obs, *, scale="auto", refine_options=None, families=("polynomia
         notes.append(f"{V} views are too few for cross-validation (it needs {MIN_CV_VIEWS}): "
                      f"the model was chosen by the Bayesian information criterion instead, which is less "
                      f"reliable (on the paper's simulated hard lens with 4-5 views it takes radial 1 where "
-                     f"the lens needs radial 2: ~3x the field error over the image); give {MIN_CV_VIEWS}+ views "
-                     f"or force the model")
+                     f"the lens needs radial 2: ~3x the field error over the image; on real lenses from 4-5 "
+                     f"views its held-out error is 1.04-1.14x OpenCV's best model's, typically, and up to 13x); "
+                     f"give {MIN_CV_VIEWS}+ views or force the model")
     observed = obs.corners().reshape(-1, 2)
     table = {}
 
