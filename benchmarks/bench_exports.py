@@ -9,7 +9,8 @@ fitted to it over the boards' hull and over the whole image (:func:`lenscal.expo
 the better fit of each is shown) and the one each format writes by default
 (:func:`lenscal.export.best_conversion`). Printed per data set and candidate: the distorted-image
 conversion error ``|D_cv(U(q)) - q|`` inside the training boards' hull (RMS / max px) and over
-the whole image (RMS / max px, pixels a model cannot undistort left out and counted), and which
+the whole image (RMS / max px, pixels a model cannot undistort left out and counted), the share of
+the image within 0.5 px with OpenCV's undistortion converged (``faithful_fraction``), and which
 candidate ``opencv.yaml`` and ``ros.yaml`` get. Target (issue 10): inside the hull the written
 file agrees with the model to <= 0.1 px RMS and <= 0.5 px max.
 """
@@ -28,8 +29,9 @@ def main():
     ap.add_argument("--data", type=Path, default=ROOT.parent / "shared" / "data")
     ap.add_argument("--only", nargs="*", default=())
     a = ap.parse_args()
-    print("| data set | model | OpenCV model | fitted over | hull RMS / max px | whole image RMS / max px | pixels left out | written to |")
-    print("|---|---|---|---|---|---|---|---|")
+    print("| data set | model | OpenCV model | fitted over | hull RMS / max px | whole image RMS / max px | "
+          "image within 0.5 px | pixels left out | written to |")
+    print("|---|---|---|---|---|---|---|---|---|")
     for f in sorted(a.data.glob("*/corners.*.json")):
         name = f"{f.parent.name}[{f.name[8:-5]}]"
         if a.only and not any(o in name for o in a.only):
@@ -41,11 +43,11 @@ def main():
         for n in EXPORT_CANDIDATES["opencv"]:
             c = table[n]
             if not isinstance(c, OpenCVConversion):
-                print(f"| {name} | {model} | {n} | failed: {c} | | | | |")
+                print(f"| {name} | {model} | {n} | failed: {c} | | | | | |")
                 continue
             dest = ", ".join(x for x, ch in (("opencv.yaml", chosen_cv), ("ros.yaml", chosen_ros)) if ch is c)
             print(f"| {name} | {model} | {c.label} | {c.region} | {c.board_rms_px:.3f} / {c.board_max_px:.3f} | "
-                  f"{c.rms_px:.3g} / {c.max_px:.3g} | {c.unsolved} | {dest or '-'} |")
+                  f"{c.rms_px:.3g} / {c.max_px:.3g} | {100 * c.faithful_fraction:.1f} % | {c.unsolved} | {dest or '-'} |")
             name = model = ""
 
 

@@ -78,6 +78,11 @@ def test_reported_error_is_the_measured_one(level, soft, hard):
     d = np.hypot(*(proj.reshape(-1, 2) - q).T)
     assert d.max() == pytest.approx(conv.max_px, rel=1e-6, abs=1e-9)
     assert np.sqrt(np.mean(d ** 2)) == pytest.approx(conv.rms_px, rel=1e-6, abs=1e-9)
+    # where over the image the file can be trusted: the share of pixels within the faithful max
+    assert conv.faithful_fraction == pytest.approx(np.mean(d <= 0.5), abs=1e-9)
+    assert f"within 0.5 px at {100 * conv.faithful_fraction:.3g}% of the pixels" in conv.describe()
+    if level == "hard":
+        assert 0.5 < conv.faithful_fraction < 1  # the hard lens's 5 coefficients miss at the image's corners
 
 
 @pytest.mark.parametrize("level", ["soft", "hard"])

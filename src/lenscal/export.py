@@ -22,7 +22,7 @@ from __future__ import annotations
 import json
 import math
 import re
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import cv2
 import numpy as np
@@ -63,7 +63,10 @@ class OpenCVConversion:
     calibration holds no poses); ``region``: where the model was fitted ("boards": the boards'
     hull, "image": the whole image); ``exact``: no fit was needed; ``pixels``: pixels measured;
     ``unsolved``: pixels left out (a model undefined or not invertible there, e.g. beyond a
-    fisheye's field of view); ``fit``: the LM outcome (empty if exact).
+    fisheye's field of view); ``fit``: the LM outcome (empty if exact); ``faithful_fraction``: the
+    share of the pixels the calibration's model undistorts where the distorted-image error is at
+    most :data:`FAITHFUL_MAX_PX` and OpenCV's own undistortion converges (where over the whole image
+    the file can be trusted, both ways).
     """
 
     model: object
@@ -80,6 +83,7 @@ class OpenCVConversion:
     board_max_px: float | None = None
     board_pixels: int = 0
     region: str = "image"
+    faithful_fraction: float | None = None
 
     @property
     def coefficients(self) -> np.ndarray:
@@ -118,7 +122,8 @@ class OpenCVConversion:
     def error_dict(self) -> dict:
         return {"rms": self.rms_px, "max": self.max_px, "max_ideal": self.max_ideal_px, "exact": self.exact,
                 "pixels": self.pixels, "unsolved": self.unsolved, "board_rms": self.board_rms_px,
-                "board_max": self.board_max_px, "board_pixels": self.board_pixels, "fitted_over": self.region}
+                "board_max": self.board_max_px, "board_pixels": self.board_pixels, "fitted_over": self.region,
+                "faithful_fraction": self.faithful_fraction}
 
     def describe(self) -> str:
         if self.exact:
@@ -127,9 +132,12 @@ class OpenCVConversion:
         board = ("" if self.board_rms_px is None else
                  f"inside the boards' hull rms {self.board_rms_px:.3g} px, max {self.board_max_px:.3g} px; ")
         left = f"; {self.unsolved} pixels beyond a model's field of view left out" if self.unsolved else ""
+        share = ("" if self.faithful_fraction is None else
+                 f", within {FAITHFUL_MAX_PX:g} px at {100 * self.faithful_fraction:.3g}% of the pixels lenscal's "
+                 f"model undistorts")
         return (f"{self.label} fit over the {'boards' if self.region == 'boards' else 'whole image'}: "
                 f"distorted-image error {board}over the whole {w}x{h} image rms {self.rms_px:.3g} px, "
-                f"max {self.max_px:.3g} px (ideal-image max {self.max_ideal_px:.3g} px){left}")
+                f"max {self.max_px:.3g} px{share} (ideal-image max {self.max_ideal_px:.3g} px){left}")
 
     def __repr__(self):
         return f"OpenCVConversion({self.describe()})"
@@ -256,7 +264,8 @@ def _measure(calib, m, size, tol=1e-6, shared=None, step=1):
     dd = d[fin]
     out = {"rms": float(np.sqrt(np.mean(dd * dd))) if dd.size else float("nan"),
            "max": float(dd.max()) if dd.size else float("nan"), "max_ideal": max_ideal, "pixels": int(ok.size),
-           "unsolved": unsolved, "board_rms": None, "board_max": None, "board_pixels": 0}
+           "unsolved": unsolved, "board_rms": None, "board_max": None, "board_pixels": 0,
+           "faithful_fraction": float(np.mean(fin & (d <= FAITHFUL_MAX_PX) & conv))}
     if in_hull is not None:
         hb = in_hull[ok] & fin
         if hb.any():
@@ -333,7 +342,8 @@ def _convert(calib, coefficients, grid_step, max_iter, region, shared, measure_s
             e = _measure(calib, m, size, shared=shared) if hull is not None else None
             return OpenCVConversion(m, K.copy(), size, 0.0, 0.0, 0.0, True, size[0] * size[1],
                                     board_rms_px=0.0 if e else None, board_max_px=0.0 if e else None,
-                                    board_pixels=e["board_pixels"] if e else 0, region=fit_region)
+                                    board_pixels=e["board_pixels"] if e else 0, region=fit_region,
+                                    faithful_fraction=1.0)
     q_d = _pixel_grid(size, float(grid_step))
     if fit_region == "boards":
         from .evaluation.field import inside_polygon
@@ -366,7 +376,7 @@ def _measured(calib, conv, shared, step=1):
     e = _measure(calib, conv.model, conv.image_size, shared=shared, step=step)
     return OpenCVConversion(conv.model, conv.camera_matrix, conv.image_size, e["rms"], e["max"], e["max_ideal"], False,
                             e["pixels"], e["unsolved"], conv.fit, e["board_rms"], e["board_max"], e["board_pixels"],
-                            conv.region)
+                            conv.region, e["faithful_fraction"])
 
 
 def _pair_errors(m, q_d, q_p):
@@ -574,7 +584,8 @@ def _error_block(conv, indent):
     return ["conversion_error_px:", f"{p}rms: {num(e['rms'])}", f"{p}max: {num(e['max'])}",
             f"{p}max_ideal: {num(e['max_ideal'])}", f"{p}board_rms: {num(e['board_rms'])}",
             f"{p}board_max: {num(e['board_max'])}", f"{p}exact: {int(e['exact'])}",
-            f"{p}pixels: {e['pixels']}", f"{p}unsolved: {e['unsolved']}", f"{p}fitted_over: {e['fitted_over']}"]
+            f"{p}pixels: {e['pixels']}", f"{p}unsolved: {e['unsolved']}", f"{p}fitted_over: {e['fitted_over']}",
+            f"{p}faithful_fraction: {num(e['faithful_fraction'])}"]
 
 
 # --------------------------------------------------------------------------- formats
@@ -623,11 +634,8 @@ def export_ros(calib: Calibration, *, camera_name="camera", coefficients=None, p
         coefficients = _check_n(coefficients, (5, 8, "fisheye"))
     conv = _conversion_for(calib, coefficients, conversion, max_error_px, allowed=(4, 5, 8, "fisheye"), fmt="ros")
     if conv.n == 4:  # plumb_bob has 5: k3 = 0 is exact
-        conv = OpenCVConversion(OpenCVModel(np.append(conv.coefficients, 0.0), centre=conv.model.centre,
-                                            scale=conv.model.scale, n=5), conv.camera_matrix, conv.image_size,
-                                conv.rms_px, conv.max_px, conv.max_ideal_px, conv.exact, conv.pixels,
-                                conv.unsolved, conv.fit, conv.board_rms_px, conv.board_max_px, conv.board_pixels,
-                                conv.region)
+        conv = replace(conv, model=OpenCVModel(np.append(conv.coefficients, 0.0), centre=conv.model.centre,
+                                              scale=conv.model.scale, n=5))
     K = conv.camera_matrix
     if projection is None:
         P3 = K
