@@ -35,9 +35,6 @@ SECTIONS = (("summary", "Summary"), ("coverage", "Coverage of the image"), ("res
 _MAX_SMALL_MULTIPLES = 48
 
 
-_WARN_CONVERSION_PX = 0.1
-
-
 def _images_section(calib, paths, notes, obs_sets):
     parts = []
     try:
@@ -716,7 +713,8 @@ def _section_model(c):
 
 
 def _section_exports(c, conversions=None):
-    from ..export import EXPORT_CANDIDATES, ROS_MODELS, best_conversion, export_warning
+    from ..export import (EXPORT_CANDIDATES, FAITHFUL_MAX_PX, FAITHFUL_RMS_PX, ROS_MODELS, best_conversion,
+                          export_warning)
     calib, size = c.calib, c.size
     if not _has_K(calib):
         return _note("The model has no camera matrix K: it can only be exported as lenscal JSON "
@@ -733,23 +731,26 @@ def _section_exports(c, conversions=None):
         written = [f for f, ok in (("OpenCV", cv is conv), ("ROS", cv is ros)) if ok]
         where = ", ".join(carriers) + (f" &mdash; <b>written ({', '.join(written)})</b>" if written else "")
         if isinstance(cv, str):
-            rows.append([_esc(str(n)), where, "&mdash;", "&mdash;", "&mdash;", "&mdash;", _esc(cv)])
+            rows.append([_esc(str(n)), where, "&mdash;", "&mdash;", "&mdash;", "&mdash;", "&mdash;", _esc(cv)])
             continue
-        bmax = cv.region_errors[1]
-        bad = bmax > _WARN_CONVERSION_PX
+        rms, bmax = cv.region_errors
+
+        def mark(text):
+            return text if cv.faithful else f'<span class="bad">{text}</span>'
+        share = "&mdash;" if cv.faithful_fraction is None else f"{100 * cv.faithful_fraction:.3g}&nbsp;%"
         rows.append([_esc(cv.label) + (f" ({' '.join(cv.model.param_names)})"), where,
-                     _f(cv.board_rms_px, ".3g"),
-                     (f'<span class="bad">{_f(bmax, ".3g")}</span>' if bad else _f(bmax, ".3g")),
-                     _f(cv.rms_px, ".3g"), _f(cv.max_px, ".3g"),
+                     mark(_f(rms, ".3g")), mark(_f(bmax, ".3g")), _f(cv.rms_px, ".3g"), _f(cv.max_px, ".3g"), share,
                      _esc(", ".join(f"{k}={v:.5g}" for k, v in cv.model.params().items()))])
     out = _table(["OpenCV model", "format", "boards RMS px", "boards max px", "image RMS px", "image max px",
-                  "coefficients"], rows, left=(0, 1, 6))
+                  f"image within {FAITHFUL_MAX_PX:g} px", "coefficients"], rows, left=(0, 1, 7))
     out += _note("Error of each OpenCV model against this calibration at <i>every</i> pixel, "
                  "|D<sub>cv</sub>(U(q)) &minus; q| in the captured image, inside the training boards' hull and over "
                  "the whole image; K is kept. Each format gets the model that reproduces the calibration best "
                  f"inside the boards ({', '.join(map(str, EXPORT_CANDIDATES['opencv']))} for OpenCV, "
                  f"{', '.join(map(str, EXPORT_CANDIDATES['ros']))} for ROS). The lenscal JSON model is exact. "
-                 f"Red: above {_WARN_CONVERSION_PX} px.")
+                 f"Red: not faithful inside the boards (above {FAITHFUL_RMS_PX:g} px RMS or {FAITHFUL_MAX_PX:g} px "
+                 f"max). \"Image within\": the share of the image where the model is within {FAITHFUL_MAX_PX:g} px "
+                 f"and OpenCV's undistortion converges.")
     best = conv.region_errors[1]
     c.facts["export_max"] = best
     warning = export_warning(calib, conv)
