@@ -13,8 +13,8 @@ sigma 0.1 and 0.5 px, seeds ``0..seeds-1``; and every real corner file ``DATA/*/
 (loaded with ``skip_empty=True``; skipped when DATA is absent). Recorded per data set: the model
 ``lenscal.calibrate(obs)`` chooses, the seconds it takes, and (simulated) its field error against
 the truth after the best homography (``lenscal.evaluation.field.field_error``, px RMS) over a
-33 x 25 grid of the whole image and inside the training boards' hull; (real) its undistortion of
-a 33 x 25 grid of the image. ``--compare`` prints every data set whose choice, field errors (to
+33 x 25 grid of the whole image and over the points of a 65 x 49 grid inside the training boards'
+hull; (real) its undistortion of a 33 x 25 grid of the image. ``--compare`` prints every data set whose choice, field errors (to
 1e-6 relative) or undistortion (to 1e-6 px) differ, and the total times.
 """
 from __future__ import annotations
@@ -103,7 +103,8 @@ def differences(a, b):
         ga, gb = _grid(ra), _grid(rb)
         if ga is not None and gb is not None:
             both = np.isfinite(ga) & np.isfinite(gb)
-            if not np.array_equal(np.isfinite(ga), np.isfinite(gb)) or np.max(np.abs(ga[both] - gb[both])) > 1e-6:
+            if not np.array_equal(np.isfinite(ga), np.isfinite(gb)) or (both.any() and
+                                                                        np.max(np.abs(ga[both] - gb[both])) > 1e-6):
                 same = False
         if not same:
             show = ("chosen", "image", "boards", "error")

@@ -10,7 +10,8 @@ the better fit of each is shown) and the one each format writes by default
 (:func:`lenscal.export.best_conversion`). Printed per data set and candidate: the distorted-image
 conversion error ``|D_cv(U(q)) - q|`` inside the training boards' hull (RMS / max px) and over
 the whole image (RMS / max px, pixels a model cannot undistort left out and counted), the share of
-the image within 0.5 px with OpenCV's undistortion converged (``faithful_fraction``), and which
+the pixels with a ray (lenscal's model undistorts them) within 0.5 px with OpenCV's undistortion
+converged (``faithful_fraction``), and which
 candidate ``opencv.yaml`` and ``ros.yaml`` get. Target (issue 10): inside the hull the written
 file agrees with the model to <= 0.1 px RMS and <= 0.5 px max.
 """
@@ -30,7 +31,7 @@ def main():
     ap.add_argument("--only", nargs="*", default=())
     a = ap.parse_args()
     print("| data set | model | OpenCV model | fitted over | hull RMS / max px | whole image RMS / max px | "
-          "image within 0.5 px | pixels left out | written to |")
+          "within 0.5 px (of the pixels with a ray) | pixels left out | written to |")
     print("|---|---|---|---|---|---|---|---|---|")
     for f in sorted(a.data.glob("*/corners.*.json")):
         name = f"{f.parent.name}[{f.name[8:-5]}]"

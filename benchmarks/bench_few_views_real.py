@@ -72,6 +72,12 @@ def run(data, n_views, n_subsets):
     return out
 
 
+def _best_opencv(row):
+    """The lowest held-out RMS of OpenCV's models on one subset (NaN when all failed)."""
+    v = [row[c] for c in OPENCV_METHODS if np.isfinite(row[c])]
+    return min(v) if v else float("nan")
+
+
 def summary(results):
     lines = ["| data set | subsets | " + " | ".join(f"{m} / best OpenCV: geo-mean, max, > 1.01, NaN"
                                                  for m in LENSCAL_METHODS) + " |",
@@ -80,7 +86,7 @@ def summary(results):
     for name, rows in results.items():
         cells = []
         for m in LENSCAL_METHODS:
-            r = np.array([row[m] / np.nanmin([row[c] for c in OPENCV_METHODS]) for row in rows])
+            r = np.array([row[m] / _best_opencv(row) for row in rows])
             pooled[m] += r.tolist()
             ok = np.isfinite(r)
             cells.append(f"{np.exp(np.mean(np.log(r[ok]))):.3f}, {r[ok].max():.2f}, {int(np.sum(r[ok] > 1.01))}, "

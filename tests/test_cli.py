@@ -235,7 +235,8 @@ def test_selection_table_shows_every_member_the_outer_corner_test_scored_and_no_
     lines = selection_lines({"criterion": "c", "candidates": rows, "notes": [note, "other note"]}, limit=3,
                             printed=[note])
     shown = [ln.split()[0:2] for ln in lines[2:] if not ln.strip().startswith(("note", "("))]
-    assert ["scored", "late"] in shown and ["picked", "0.35000"] not in shown
+    assert ["scored", "late"] in shown  # beyond the limit, but the outer-corner test scored it
+    assert [w[0] for w in shown].count("picked") == 1  # the chosen member once
     assert sum("cheap" in ln for ln in lines) == 2  # limit 3 besides the chosen: the scored one and the best two
     assert any("<- chosen" in ln and "picked" in ln for ln in lines)
     assert not any(note in ln for ln in lines) and any("note: other note" in ln for ln in lines)

@@ -3,6 +3,7 @@ independently, the closed-form starts' exactness, the fisheye's m-parameterisati
 scale reproduces a true inverse Kannala-Brandt lens), its validity domain and its smooth limits.
 The registry-wide contract (identity, round trips, Jacobians, serialisation) is in test_models.py."""
 import json
+import re
 
 import numpy as np
 import pytest
@@ -351,6 +352,16 @@ def test_fisheye_distort_converges_where_the_radial_start_is_beyond_the_domain(f
     np.testing.assert_allclose(info.q, q, rtol=0, atol=1e-8)
 
 
+def test_fisheye_distort_start_is_checked_before_it_is_moved_inside():
+    fe = TANGENTIAL_WIDE
+    t = np.array([[400.0, 300.0]])
+    for q0, words in ((np.zeros(2), "`q0` must have shape (N, 2)"), ("abc", "`q0` must be an (N, 2) array"),
+                      (np.zeros((3, 2)), "`q0` has shape (3, 2), expected (1, 2)"),
+                      (np.full((1, 2), np.inf), "`q0` has infinite coordinates")):
+        with pytest.raises(InputError, match=re.escape(words)):
+            fe.inverse_info(t, q0)
+
+
 def test_newton_next_to_a_pole_is_not_taken_for_a_root():
     """Started at the domain's edge (the stretch of the map ~1e20 there), a point far from its root
     must not pass the stretch-relaxed convergence test: it converges to the root or is reported."""
@@ -474,18 +485,38 @@ def test_fisheye_closed_form_start_is_inside_the_domain_on_noisy_pairs():
     assert np.isfinite(fitted.undistort(q_noisy)).all()
 
 
-@pytest.mark.parametrize("radial, tangential", [(0, False), (2, False), (3, True), (4, False)])
-def test_fisheye_closed_form_scan_on_a_subsample_finds_the_full_scans_solution(monkeypatch, radial, tangential):
-    """Many noisy pairs: the scan over m on every k-th pair, then down the grid on all pairs, ends
-    where the scan on all pairs does (the start is the same, only cheaper)."""
+# (truth's m, truth's radial order, template radial, tangential, minima the subsample's scan follows
+# on all pairs; None: one ends beyond the domain, so the scan runs on all pairs)
+SCAN_CASES = [(1.6, 3, 0, False, 1), (1.6, 3, 2, False, 1), (1.6, 3, 3, True, 1), (1.6, 3, 4, False, None),
+              (2.2, 1, 3, False, 2)]
+
+
+@pytest.mark.parametrize("m, truth_radial, radial, tangential, minima", SCAN_CASES)
+def test_fisheye_closed_form_scan_on_a_subsample_finds_the_full_scans_solution(monkeypatch, m, truth_radial, radial,
+                                                                               tangential, minima):
+    """Many noisy pairs: the scan over m on every k-th pair, then down the grid on all pairs from
+    each of its minima (one or two here), ends where the scan on all pairs does; when a minimum
+    ends beyond the domain it falls back to the scan on all pairs (the start is the same, only
+    cheaper)."""
     import lenscal.models.fisheye as fisheye_module
-    truth = FisheyeModel([1.6, -0.05, 0.01, -0.002], centre=(321.0, 238.0), scale=400.0, radial=3)
+    coeffs = [m, -0.05, 0.01, -0.002] if truth_radial == 3 else [m, -0.03]
+    truth = FisheyeModel(coeffs, centre=(321.0, 238.0), scale=400.0, radial=truth_radial)
     q = random_points(SIZE, 16000, seed=4)
     rng = np.random.default_rng(5)
     qp = truth.undistort(q) + rng.normal(0, 0.5, q.shape)
     template = FisheyeModel(centre=(324.0, 236.0), scale=380.0, radial=radial, tangential=tangential)
     assert len(q) > 4 * fisheye_module.SCAN_PAIRS
+    taken = []
+    scan = fisheye_module._scan_subsampled
+
+    def spy(*args):
+        out = scan(*args)
+        taken.append(None if out[0] is None else len(out[1]))
+        return out
+    monkeypatch.setattr(fisheye_module, "_scan_subsampled", spy)
     fast = fit_closed_form(q, qp, template)
+    assert taken == [minima]  # the path this case is meant to exercise
     monkeypatch.setattr(fisheye_module, "SCAN_PAIRS", 10 ** 9)
     full = fit_closed_form(q, qp, template)
+    assert taken[1:] == [None]  # no subsample: the full scan
     np.testing.assert_allclose(fast.coeffs, full.coeffs, rtol=1e-12, atol=1e-12)

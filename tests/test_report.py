@@ -579,3 +579,7 @@ def test_a_model_whose_field_of_view_ends_inside_the_image_is_shown_so_not_as_a_
     assert "the model cannot be inverted at" not in text and "fold of the" not in text
     assert "the model has no ray for" in text
     assert "The colour scale stops at" in text and "the 95th percentile" in text
+    # a model file without the calibration's warning (another method, an older file): the page says it
+    bare = dataclasses.replace(calib, diagnostics={k: v for k, v in calib.diagnostics.items() if k != "warnings"})
+    text = html.unescape(make_report(bare, sim.train))
+    assert re.search(r"the model has no ray for [1-9]\d* of \d+ grid pixels of the image", text)

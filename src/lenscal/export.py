@@ -343,7 +343,7 @@ def _convert(calib, coefficients, grid_step, max_iter, region, shared, measure_s
             return OpenCVConversion(m, K.copy(), size, 0.0, 0.0, 0.0, True, size[0] * size[1],
                                     board_rms_px=0.0 if e else None, board_max_px=0.0 if e else None,
                                     board_pixels=e["board_pixels"] if e else 0, region=fit_region,
-                                    faithful_fraction=1.0)
+                                    faithful_fraction=e["faithful_fraction"] if e else 1.0)
     q_d = _pixel_grid(size, float(grid_step))
     if fit_region == "boards":
         from .evaluation.field import inside_polygon

@@ -52,7 +52,7 @@ def _coefficients(text):
 def conversion_lines(table, chosen, fmt) -> list[str]:
     """The export candidates of :func:`lenscal.export.best_conversion` as text lines, the chosen
     marked: the OpenCV model, its error inside the boards' hull and over the whole image, and the
-    share of the image where it is within :data:`lenscal.export.FAITHFUL_MAX_PX`."""
+    share of the pixels with a ray where it is within :data:`lenscal.export.FAITHFUL_MAX_PX`."""
     from ..export import FAITHFUL_MAX_PX
     out = [f"{fmt} export: the OpenCV model reproducing the calibration best inside the boards' region"]
     for n, c in table.items():
@@ -62,7 +62,7 @@ def conversion_lines(table, chosen, fmt) -> list[str]:
         board = "n/a" if c.board_rms_px is None else f"rms {c.board_rms_px:.3f} max {c.board_max_px:.3f}"
         mark = "  <- written" if c is chosen else ""
         share = ("" if c.faithful_fraction is None else
-                 f", within {FAITHFUL_MAX_PX:g} px at {100 * c.faithful_fraction:.3g}%")
+                 f", within {FAITHFUL_MAX_PX:g} px at {100 * c.faithful_fraction:.3g}% of the pixels with a ray")
         out.append(f"  {c.label:28s} boards {board} px; image rms {c.rms_px:.3g} max {c.max_px:.3g} px{share}{mark}")
     return out
 

@@ -52,9 +52,11 @@ def _finite_rows(a):
     return np.isfinite(a[:, 0]) & np.isfinite(a[:, 1])
 
 
-# the relaxed convergence test's ceiling, relative to the target's norm (px/px): next to a pole of
-# ``forward`` (a fisheye's 90 degrees) the stretch is astronomic and the residual/stretch test holds
-# far from the root; a residual this small against the target means a converged point
+# the relaxed convergence test's ceiling, relative to the target's norm (px/px, from pixel (0, 0)):
+# next to a pole of ``forward`` (a fisheye's 90 degrees) the stretch is astronomic and the
+# residual/stretch test holds far from the root; a residual this small against the target means a
+# converged point (near a pole the target is far from the image, so the origin does not matter; away
+# from one the stretch, not this cap, sets the test)
 RELATIVE_TOL = 1e-7
 
 

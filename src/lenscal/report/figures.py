@@ -220,15 +220,15 @@ def _fig_distortion(calib, size, unc):
         from matplotlib.ticker import MaxNLocator
         top = float(mag[finite].max())
         # a wide lens's displacement grows without bound towards 90 degrees: the scale then stops at
-        # the 95th percentile (the rest in the top colour), else the whole field is one pale colour
+        # the 95th percentile (the rest in the "over" colour), else the whole field is one pale colour
         p95 = float(np.percentile(mag[finite], 95))
         shown = p95 if top > 4 * p95 else top
-        mm = np.ma.masked_invalid(np.minimum(mag, shown))
+        mm = np.ma.masked_invalid(mag)
         levels = MaxNLocator(nbins=10).tick_values(0, shown)
         cf = ax.contourf(U, V, mm, levels=levels, cmap="magma_r", alpha=0.85, extend="max" if shown < top else "neither")
         cs = ax.contour(U, V, mm, levels=levels[1:-1], colors="k", linewidths=0.5)
         ax.clabel(cs, fmt="%g px", fontsize=7)
-        fig.colorbar(cf, ax=ax, shrink=0.8, label="|U(q) - q| (px)" + (f", above {shown:.3g} in the top colour"
+        fig.colorbar(cf, ax=ax, shrink=0.8, label="|U(q) - q| (px)" + (f", above {shown:.3g}: the arrow's colour"
                                                                       if shown < top else ""))
         corners = mag[[0, 0, -1, -1], [0, -1, 0, -1]]
         stats.update(max=top, mean=float(mag[finite].mean()),

@@ -266,9 +266,12 @@ def _section_distortion(c):
     if _has_K(c.calib):
         dpp = m.centre - np.asarray(c.calib.camera_matrix)[:2, 2]
         rows.append(["offset from the principal point (cx, cy)", f"({dpp[0]:+.2f}, {dpp[1]:+.2f})&nbsp;px"])
-    if st.get("failed") and m.closed_form == "undistort":  # its own rule: no ray there (the warning says so)
+    if st.get("failed") and m.closed_form == "undistort":  # its own rule: no ray there
         rows.append(["grid pixels with no ray (beyond the model's field of view; grey in the figure)",
                      f"{st['failed']} of {st['points']}"])
+        if not any(w.startswith("the model has no ray") for w in c.warnings):  # e.g. a model file of another method
+            c.warnings.append(f"the model has no ray for {st['failed']} of {st['points']} grid pixels of the image: "
+                              "its field of view ends there; undistorted images cannot show that part")
     elif st.get("failed"):
         rows.append(["grid pixels where the model could not be inverted",
                      f'<span class="bad">{st["failed"]} of {st["points"]}</span>'])
@@ -733,24 +736,26 @@ def _section_exports(c, conversions=None):
         if isinstance(cv, str):
             rows.append([_esc(str(n)), where, "&mdash;", "&mdash;", "&mdash;", "&mdash;", "&mdash;", _esc(cv)])
             continue
-        rms, bmax = cv.region_errors
-
         def mark(text):
             return text if cv.faithful else f'<span class="bad">{text}</span>'
         share = "&mdash;" if cv.faithful_fraction is None else f"{100 * cv.faithful_fraction:.3g}&nbsp;%"
         rows.append([_esc(cv.label) + (f" ({' '.join(cv.model.param_names)})"), where,
-                     mark(_f(rms, ".3g")), mark(_f(bmax, ".3g")), _f(cv.rms_px, ".3g"), _f(cv.max_px, ".3g"), share,
+                     mark(_f(cv.board_rms_px, ".3g")), mark(_f(cv.board_max_px, ".3g")),
+                     mark(_f(cv.rms_px, ".3g")) if cv.board_rms_px is None else _f(cv.rms_px, ".3g"),
+                     mark(_f(cv.max_px, ".3g")) if cv.board_rms_px is None else _f(cv.max_px, ".3g"), share,
                      _esc(", ".join(f"{k}={v:.5g}" for k, v in cv.model.params().items()))])
     out = _table(["OpenCV model", "format", "boards RMS px", "boards max px", "image RMS px", "image max px",
-                  f"image within {FAITHFUL_MAX_PX:g} px", "coefficients"], rows, left=(0, 1, 7))
+                  f"within {FAITHFUL_MAX_PX:g} px (share of the pixels with a ray)", "coefficients"], rows,
+                 left=(0, 1, 7))
     out += _note("Error of each OpenCV model against this calibration at <i>every</i> pixel, "
                  "|D<sub>cv</sub>(U(q)) &minus; q| in the captured image, inside the training boards' hull and over "
                  "the whole image; K is kept. Each format gets the model that reproduces the calibration best "
                  f"inside the boards ({', '.join(map(str, EXPORT_CANDIDATES['opencv']))} for OpenCV, "
                  f"{', '.join(map(str, EXPORT_CANDIDATES['ros']))} for ROS). The lenscal JSON model is exact. "
-                 f"Red: not faithful inside the boards (above {FAITHFUL_RMS_PX:g} px RMS or {FAITHFUL_MAX_PX:g} px "
-                 f"max). \"Image within\": the share of the image where the model is within {FAITHFUL_MAX_PX:g} px "
-                 f"and OpenCV's undistortion converges.")
+                 f"Red: not faithful inside the boards (over the image without poses): above {FAITHFUL_RMS_PX:g} px "
+                 f"RMS or {FAITHFUL_MAX_PX:g} px max. \"Within {FAITHFUL_MAX_PX:g} px\": the share of the pixels where "
+                 f"this calibration has a ray at which the OpenCV model is within {FAITHFUL_MAX_PX:g} px and OpenCV's "
+                 f"undistortion converges.")
     best = conv.region_errors[1]
     c.facts["export_max"] = best
     warning = export_warning(calib, conv)
