@@ -14,8 +14,9 @@ sigma 0.1 and 0.5 px, seeds ``0..seeds-1``; and every real corner file ``DATA/*/
 ``lenscal.calibrate(obs)`` chooses, the seconds it takes, and (simulated) its field error against
 the truth after the best homography (``lenscal.evaluation.field.field_error``, px RMS) over a
 33 x 25 grid of the whole image and over the points of a 65 x 49 grid inside the training boards'
-hull; (real) its undistortion of a 33 x 25 grid of the image. ``--compare`` prints every data set whose choice, field errors (to
-1e-6 relative) or undistortion (to 1e-6 px) differ, and the total times.
+hull; (real) its undistortion of a 33 x 25 grid of the image. ``--compare`` prints every data set
+whose choice, field errors (to 1e-6 relative) or undistortion (to 1e-6 px) differ, and the total
+times.
 """
 from __future__ import annotations
 
@@ -108,7 +109,9 @@ def differences(a, b):
                 same = False
         if not same:
             show = ("chosen", "image", "boards", "error")
-            lines.append(f"{key}: {({k: ra.get(k) for k in show if k in ra})} -> {({k: rb.get(k) for k in show if k in rb})}")
+            before = {k: ra.get(k) for k in show if k in ra}
+            after = {k: rb.get(k) for k in show if k in rb}
+            lines.append(f"{key}: {before} -> {after}")
     return lines
 
 
@@ -124,8 +127,8 @@ def main(argv=None):
         lines = differences(old, new)
         print("\n".join(lines))
         common = [k for k in old if k in new]
-        print(f"differ: {len(lines)} of {len(common)} data sets; default's time {sum(old[k]['seconds'] for k in common):.1f}"
-              f" s -> {sum(new[k]['seconds'] for k in common):.1f} s")
+        t_old, t_new = (sum(r[k]["seconds"] for k in common) for r in (old, new))
+        print(f"differ: {len(lines)} of {len(common)} data sets; default's time {t_old:.1f} s -> {t_new:.1f} s")
         return
     print(f"lenscal from {Path(lenscal.__file__).parent}", flush=True)
     out = sweep(a.seeds, a.data)

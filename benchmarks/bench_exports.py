@@ -48,7 +48,8 @@ def main():
                 continue
             dest = ", ".join(x for x, ch in (("opencv.yaml", chosen_cv), ("ros.yaml", chosen_ros)) if ch is c)
             print(f"| {name} | {model} | {c.label} | {c.region} | {c.board_rms_px:.3f} / {c.board_max_px:.3f} | "
-                  f"{c.rms_px:.3g} / {c.max_px:.3g} | {100 * c.faithful_fraction:.1f} % | {c.unsolved} | {dest or '-'} |")
+                  f"{c.rms_px:.3g} / {c.max_px:.3g} | {100 * c.faithful_fraction:.1f} % | {c.unsolved} | "
+                  f"{dest or '-'} |")
             name = model = ""
 
 

@@ -175,8 +175,8 @@ def field_of_view_warning(one: OneToOne) -> str | None:
     :func:`check_one_to_one`), or None when every pixel has a ray."""
     if not one.outside_fraction > 0:
         return None
-    return (f"the model has no ray for {100 * one.outside_fraction:.3g}% of the image, in {one.outside_region}: its field "
-            f"of view ends there (rays at 90 degrees from its axis, beyond, or within a few degrees of it); undistorted images cannot "
-            f"show that part "
-            f"and the exports cannot carry it. On a circular fisheye that is the dark border around the image "
-            f"circle; where the lens does see, views with the board there would extend the model")
+    return (f"the model has no ray for {100 * one.outside_fraction:.3g}% of the image, in {one.outside_region}: "
+            f"its field of view ends there (rays at 90 degrees from its axis, beyond, or within a few degrees of "
+            f"it); undistorted images cannot show that part and the exports cannot carry it. On a circular fisheye "
+            f"that is the dark border around the image circle; where the lens does see, views with the board there "
+            f"would extend the model")

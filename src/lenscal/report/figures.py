@@ -225,7 +225,8 @@ def _fig_distortion(calib, size, unc):
         shown = p95 if top > 4 * p95 else top
         mm = np.ma.masked_invalid(mag)
         levels = MaxNLocator(nbins=10).tick_values(0, shown)
-        cf = ax.contourf(U, V, mm, levels=levels, cmap="magma_r", alpha=0.85, extend="max" if shown < top else "neither")
+        cf = ax.contourf(U, V, mm, levels=levels, cmap="magma_r", alpha=0.85,
+                         extend="max" if shown < top else "neither")
         cs = ax.contour(U, V, mm, levels=levels[1:-1], colors="k", linewidths=0.5)
         ax.clabel(cs, fmt="%g px", fontsize=7)
         fig.colorbar(cf, ax=ax, shrink=0.8, label="|U(q) - q| (px)" + (f", above {shown:.3g}: the arrow's colour"
