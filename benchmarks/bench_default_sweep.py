@@ -44,32 +44,35 @@ def chosen(calib):
     return calib.diagnostics.get("model_selection", {}).get("chosen")
 
 
+def timed_calibration(obs):
+    """(``lenscal.calibrate(obs)`` or None, the record so far: its seconds, or the error)."""
+    t0 = time.perf_counter()
+    try:
+        calib = lenscal.calibrate(obs)
+    except lenscal.LenscalError as e:
+        return None, {"error": str(e), "seconds": time.perf_counter() - t0}
+    return calib, {"chosen": chosen(calib), "seconds": time.perf_counter() - t0}
+
+
 def run_simulated(level, sigma, seed):
     sim = simulate_lens(level, sigma, seed)
     size, truth = sim.train.image_size, sim.camera.distortion
     g = image_grid(size, 65, 49)
     region = g[inside_polygon(g, training_region(sim.train))]
-    t0 = time.perf_counter()
-    try:
-        calib = lenscal.calibrate(sim.train)
-    except lenscal.LenscalError as e:
-        return {"error": str(e), "seconds": time.perf_counter() - t0}
-    seconds = time.perf_counter() - t0
-    return {"chosen": chosen(calib), "seconds": seconds,
-            "image": field_error(calib.distortion, truth, size, points=image_grid(size))["rms"],
-            "boards": field_error(calib.distortion, truth, size, points=region)["rms"]}
+    calib, rec = timed_calibration(sim.train)
+    if calib is not None:
+        rec.update(image=field_error(calib.distortion, truth, size, points=image_grid(size))["rms"],
+                   boards=field_error(calib.distortion, truth, size, points=region)["rms"])
+    return rec
 
 
 def run_real(path):
     obs = lenscal.load_observations(path, skip_empty=True)
-    t0 = time.perf_counter()
-    try:
-        calib = lenscal.calibrate(obs)
-    except lenscal.LenscalError as e:
-        return {"error": str(e), "seconds": time.perf_counter() - t0}
-    seconds = time.perf_counter() - t0
-    u = calib.distortion.undistort(image_grid(obs.image_size))
-    return {"chosen": chosen(calib), "seconds": seconds, "undistorted": np.where(np.isfinite(u), u, None).tolist()}
+    calib, rec = timed_calibration(obs)
+    if calib is not None:
+        u = calib.distortion.undistort(image_grid(obs.image_size))
+        rec["undistorted"] = np.where(np.isfinite(u), u, None).tolist()
+    return rec
 
 
 def sweep(seeds, data):

@@ -78,27 +78,26 @@ def _best_opencv(row):
     return min(v) if v else float("nan")
 
 
+def _cell(ratios):
+    """One table cell of ratios to the best OpenCV model: geometric mean, max, count above 1.01, NaNs."""
+    r = np.asarray(ratios, float)
+    ok = np.isfinite(r)
+    if not ok.any():
+        return "all NaN"
+    return (f"{np.exp(np.mean(np.log(r[ok]))):.3f}, {r[ok].max():.2f}, {int(np.sum(r[ok] > 1.01))}, "
+            f"{int(np.sum(~ok))}")
+
+
 def summary(results):
     lines = ["| data set | subsets | " + " | ".join(f"{m} / best OpenCV: geo-mean, max, > 1.01, NaN"
                                                  for m in LENSCAL_METHODS) + " |",
              "|---|---|" + "---|" * len(LENSCAL_METHODS)]
-    pooled = {m: [] for m in LENSCAL_METHODS}
+    ratios = {name: {m: [row[m] / _best_opencv(row) for row in rows] for m in LENSCAL_METHODS}
+              for name, rows in results.items()}
     for name, rows in results.items():
-        cells = []
-        for m in LENSCAL_METHODS:
-            r = np.array([row[m] / _best_opencv(row) for row in rows])
-            pooled[m] += r.tolist()
-            ok = np.isfinite(r)
-            cells.append(f"{np.exp(np.mean(np.log(r[ok]))):.3f}, {r[ok].max():.2f}, {int(np.sum(r[ok] > 1.01))}, "
-                         f"{int(np.sum(~ok))}" if ok.any() else "all NaN")
-        lines.append(f"| {name} | {len(rows)} | " + " | ".join(cells) + " |")
-    cells = []
-    for m in LENSCAL_METHODS:
-        r = np.array(pooled[m])
-        ok = np.isfinite(r)
-        cells.append(f"{np.exp(np.mean(np.log(r[ok]))):.3f}, {r[ok].max():.2f}, {int(np.sum(r[ok] > 1.01))}, "
-                     f"{int(np.sum(~ok))}" if ok.any() else "all NaN")
-    lines.append(f"| all | {sum(len(r) for r in results.values())} | " + " | ".join(cells) + " |")
+        lines.append(f"| {name} | {len(rows)} | " + " | ".join(_cell(ratios[name][m]) for m in LENSCAL_METHODS) + " |")
+    pooled = [_cell([x for r in ratios.values() for x in r[m]]) for m in LENSCAL_METHODS]
+    lines.append(f"| all | {sum(len(r) for r in results.values())} | " + " | ".join(pooled) + " |")
     return "\n".join(lines)
 
 

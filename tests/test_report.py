@@ -582,4 +582,4 @@ def test_a_model_whose_field_of_view_ends_inside_the_image_is_shown_so_not_as_a_
     # a model file without the calibration's warning (another method, an older file): the page says it
     bare = dataclasses.replace(calib, diagnostics={k: v for k, v in calib.diagnostics.items() if k != "warnings"})
     text = html.unescape(make_report(bare, sim.train))
-    assert re.search(r"the model has no ray for [1-9]\d* of \d+ grid pixels of the image", text)
+    assert re.search(r"the model has no ray for [1-9][\d.]*% of the image, in the border of the image", text)

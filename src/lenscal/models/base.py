@@ -271,12 +271,18 @@ class DistortionModel:
 
     def inverse_info(self, target, q0=None, **kw) -> InverseResult:
         """The iterative direction: solve ``forward(q) = target`` (see :func:`invert`)."""
+        target, q0 = self._checked_start(target, q0)
+        return invert(self.forward_dq, target, q0, **kw)
+
+    @staticmethod
+    def _checked_start(target, q0):
+        """``(target, q0)`` checked as (N, 2) points of one shape (``q0`` may be None)."""
         target = check_points(target, "target")
         if q0 is not None:
             q0 = check_points(q0, "q0")
             if q0.shape != target.shape:
                 raise InputError(f"`q0` has shape {q0.shape}, expected {target.shape} like the points")
-        return invert(self.forward_dq, target, q0, **kw)
+        return target, q0
 
     def inverse(self, target, q0=None, jacobians=False):
         """Iterative direction with optional Jacobians by the implicit function theorem:

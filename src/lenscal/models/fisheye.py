@@ -27,7 +27,6 @@ import scipy.linalg
 import scipy.optimize
 
 from .._checks import check_flag, check_int, check_points
-from ..errors import InputError
 from ..estimation.linalg import least_squares
 from ._component import ComponentMajorModel, horner, tangential_prism_xy
 
@@ -207,13 +206,9 @@ class FisheyeModel(ComponentMajorModel):
         within a degree or so of 90) is pulled towards the centre to the domain's edge
         (:meth:`_inside_start`; a given start ``q0`` too): from there Newton converges; from
         beyond it, it cannot start."""
-        target = check_points(target, "target")
+        target, q0 = self._checked_start(target, q0)
         if q0 is None:
             q0 = self._radial_start(target)
-        else:
-            q0 = check_points(q0, "q0")
-            if q0.shape != target.shape:
-                raise InputError(f"`q0` has shape {q0.shape}, expected {target.shape} like the points")
         return super().inverse_info(target, self._inside_start(q0), **kw)
 
     def _inside_start(self, q0, steps=40):

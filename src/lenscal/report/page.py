@@ -12,6 +12,7 @@ from .._runtime import stage
 from ..calibration import Calibration
 from ..errors import EstimationError, InputError, LenscalError
 from ..models import OpenCVModel, PolynomialModel, SplineModel
+from ..models.one_to_one import check_one_to_one, field_of_view_warning
 from ..methods.spread import spread_line
 from ..evaluation.coverage import MIN_REGION_FILL, REGION_NAMES, coverage_advice, image_coverage
 from ..observations import Observations
@@ -270,8 +271,7 @@ def _section_distortion(c):
         rows.append(["grid pixels with no ray (beyond the model's field of view; grey in the figure)",
                      f"{st['failed']} of {st['points']}"])
         if not any(w.startswith("the model has no ray") for w in c.warnings):  # e.g. a model file of another method
-            c.warnings.append(f"the model has no ray for {st['failed']} of {st['points']} grid pixels of the image: "
-                              "its field of view ends there; undistorted images cannot show that part")
+            c.warnings.extend(w for w in [field_of_view_warning(check_one_to_one(m, c.size))] if w)
     elif st.get("failed"):
         rows.append(["grid pixels where the model could not be inverted",
                      f'<span class="bad">{st["failed"]} of {st["points"]}</span>'])
