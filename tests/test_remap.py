@@ -394,6 +394,70 @@ def test_save_maps_is_atomic(tmp_path, hard_maps, monkeypatch):
     assert not (tmp_path / "nope").exists()
 
 
+@pytest.fixture(scope="module")
+def wide_maps(hard):
+    """Maps with output pixels that have no source (alpha 1: map value -1 there)."""
+    m = undistort_maps(hard, new_camera=1.0)
+    assert not m.valid.all()
+    return m
+
+
+@pytest.mark.parametrize("name", ["maps.yml", "maps.yaml", "maps.xml", "maps.json", "maps.yml.gz", "MAPS.XML", "maps.JSON.gz"])
+def test_opencv_maps_round_trip(tmp_path, wide_maps, name):
+    p = tmp_path / name
+    save_maps(wide_maps, p)
+    m = load_maps(p)
+    for k in ("map_x", "map_y", "valid", "solved", "camera_matrix"):
+        np.testing.assert_array_equal(getattr(m, k), getattr(wide_maps, k))
+        assert getattr(m, k).dtype == getattr(wide_maps, k).dtype
+    assert m.size == wide_maps.size and m.source_size == wide_maps.source_size
+    assert m.max_error_px == wide_maps.max_error_px and m.info == wide_maps.info
+    assert [f.name for f in tmp_path.iterdir()] == [name]
+    assert (p.read_bytes()[:2] == b"\x1f\x8b") == name.endswith(".gz")
+    with pytest.raises(InputError, match="lowercase"):  # OpenCV could not read it back
+        save_maps(wide_maps, tmp_path / "maps.yml.GZ")
+
+
+def test_opencv_maps_are_what_cv_remap_applies(tmp_path, hard, wide_maps):
+    """Read back by OpenCV alone (FileStorage + remap), the file undistorts as lenscal does."""
+    p = tmp_path / "maps.yml.gz"
+    save_maps(wide_maps, p)
+    fs = cv2.FileStorage(str(p), cv2.FILE_STORAGE_READ)
+    mx, my, K = fs.getNode("map_x").mat(), fs.getNode("map_y").mat(), fs.getNode("camera_matrix").mat()
+    assert fs.getNode("format").string() == "lenscal.maps/1"
+    assert (int(fs.getNode("image_width").real()), int(fs.getNode("image_height").real())) == wide_maps.size
+    fs.release()
+    np.testing.assert_array_equal(K, wide_maps.camera_matrix)
+    rng = np.random.default_rng(3)
+    img = rng.uniform(0, 1, (H, W)).astype(np.float32)
+    theirs = cv2.remap(img, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0.0)
+    np.testing.assert_array_equal(theirs, undistort_image(img, wide_maps))
+    # and the map is lenscal's model: the source of every solved output pixel, to the maps' tolerance
+    exact = _exact_source(hard, wide_maps)
+    ok = wide_maps.solved & wide_maps.valid
+    err = np.hypot(mx - exact[..., 0], my - exact[..., 1])[ok]
+    assert err.max() < 2e-3
+
+
+def test_load_opencv_maps_errors(tmp_path, hard_maps):
+    with pytest.raises(InputError, match="does not exist"):
+        load_maps(tmp_path / "missing.yml")
+    bad = tmp_path / "bad.yml"
+    bad.write_text("this: [is, not\n  a: storage")
+    with pytest.raises(InputError, match="not an OpenCV FileStorage"):
+        load_maps(bad)
+    fs = cv2.FileStorage(str(tmp_path / "calib.yml"), cv2.FILE_STORAGE_WRITE)
+    fs.write("camera_matrix", np.eye(3))
+    fs.release()
+    with pytest.raises(InputError, match="missing format, map_x"):
+        load_maps(tmp_path / "calib.yml")
+    save_maps(hard_maps, tmp_path / "m.xml")
+    text = (tmp_path / "m.xml").read_text().replace("lenscal.maps/1", "other/2")
+    (tmp_path / "m2.xml").write_text(text)
+    with pytest.raises(InputError, match="other/2"):
+        load_maps(tmp_path / "m2.xml")
+
+
 def test_load_maps_errors(tmp_path):
     with pytest.raises(InputError, match="does not exist"):
         load_maps(tmp_path / "missing.npz")

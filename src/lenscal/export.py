@@ -552,7 +552,8 @@ def export_warning(calib: Calibration, conv: OpenCVConversion) -> str | None:
     if calib.distortion.name == "spline":
         line += ("; no OpenCV model carries lenscal's residual field (the spline on top of the parametric model): "
                  "`lenscal calibrate --residual none` fits the parametric model alone, which an export may carry "
-                 "(its conversion error is printed)")
+                 "(its conversion error is printed); for images, `lenscal undistort --save-maps maps.yml.gz` "
+                 "writes remap tables OpenCV reads that carry the whole model")
     return line
 
 

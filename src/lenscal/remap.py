@@ -23,11 +23,13 @@ Images are then resampled by ``cv2.remap`` with the float32 maps; its accuracy i
 """
 from __future__ import annotations
 
+import gzip
 import io
 import json
 import math
 import time
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -38,7 +40,7 @@ from .calibration import Calibration
 from .errors import EstimationError, InputError
 
 __all__ = ["UndistortMaps", "undistort_maps", "undistort_image", "new_camera_matrix", "save_maps",
-           "load_maps", "FORMAT_MAPS"]
+           "load_maps", "FORMAT_MAPS", "OPENCV_MAP_SUFFIXES", "opencv_map_format"]
 
 FORMAT_MAPS = "lenscal.maps/1"
 _STEP = 16          # node spacing of the interpolation grid, output pixels
@@ -405,10 +407,40 @@ def undistort_image(image, maps: UndistortMaps, *, interpolation="linear", borde
 
 
 # --------------------------------------------------------------------------- files
+# OpenCV FileStorage suffixes (each also gzipped): maps any OpenCV (C++, Python) reads and remaps with
+OPENCV_MAP_SUFFIXES = (".yml", ".yaml", ".xml", ".json")
+
+
+def opencv_map_format(path) -> str | None:
+    """The FileStorage suffix of ``path`` (``.yml``, ``.yaml``, ``.xml``, ``.json``, any case, each
+    optionally ``.gz``, lowercase as OpenCV needs it) or None (a ``.npz`` file)."""
+    name = Path(path).name
+    gz = name.lower().endswith(".gz")
+    base = (name[:-3] if gz else name).lower()
+    suffix = next((s for s in OPENCV_MAP_SUFFIXES if base.endswith(s)), None)
+    if suffix is not None and gz and not name.endswith(".gz"):
+        raise InputError(f"maps file '{path}': OpenCV reads a gzipped FileStorage file only under a lowercase "
+                         f"'.gz' suffix")
+    return suffix
+
+
 def save_maps(maps: UndistortMaps, path) -> None:
-    """Write ``maps`` as a ``lenscal.maps/1`` .npz file, atomically (temporary file, then rename)."""
+    """Write ``maps`` atomically (temporary file, then rename): an OpenCV FileStorage file when
+    ``path`` ends in .yml, .yaml, .xml or .json (each optionally .gz: gzipped), else a
+    ``lenscal.maps/1`` .npz file.
+
+    The FileStorage file holds ``map_x``, ``map_y`` (float32, source pixel per output pixel, -1
+    where there is none: ``cv::remap`` then gives the border value), ``camera_matrix`` (K of the
+    output image), ``solved``, ``valid`` (uint8 0/1), the output and source sizes, ``max_error_px``
+    and ``format``, the matrices base64-encoded (OpenCV 3.2+ reads them): ``cv::FileStorage fs(path,
+    cv::FileStorage::READ); fs["map_x"] >> mx; fs["map_y"] >> my; cv::remap(img, out, mx, my,
+    cv::INTER_LINEAR);`` reproduces lenscal's undistortion, residual field included."""
     if not isinstance(maps, UndistortMaps):
         raise InputError("`maps` must be lenscal.remap.UndistortMaps")
+    suffix = opencv_map_format(path)
+    if suffix is not None:
+        write_atomic(path, _filestorage_bytes(maps, suffix, str(path).endswith(".gz")))
+        return
     buf = io.BytesIO()
     np.savez_compressed(buf, format=np.array(FORMAT_MAPS), map_x=maps.map_x, map_y=maps.map_y,
                         camera_matrix=np.asarray(maps.camera_matrix, float),
@@ -418,8 +450,27 @@ def save_maps(maps: UndistortMaps, path) -> None:
     write_atomic(path, buf.getvalue())
 
 
+def _filestorage_bytes(maps, suffix, gz) -> bytes:
+    fs = cv2.FileStorage(suffix, cv2.FILE_STORAGE_WRITE | cv2.FILE_STORAGE_MEMORY | cv2.FILE_STORAGE_BASE64)
+    fs.write("format", FORMAT_MAPS)
+    fs.write("map_x", np.ascontiguousarray(maps.map_x, np.float32))
+    fs.write("map_y", np.ascontiguousarray(maps.map_y, np.float32))
+    fs.write("camera_matrix", np.asarray(maps.camera_matrix, np.float64))
+    for k, (w, h) in (("image", maps.size), ("source", maps.source_size)):
+        fs.write(f"{k}_width", int(w))
+        fs.write(f"{k}_height", int(h))
+    fs.write("valid", maps.valid.astype(np.uint8))
+    fs.write("solved", maps.solved.astype(np.uint8))
+    fs.write("max_error_px", float(maps.max_error_px))
+    fs.write("info", json.dumps(maps.info))
+    data = fs.releaseAndGetString().encode("utf-8")
+    return gzip.compress(data, mtime=0) if gz else data
+
+
 def load_maps(path) -> UndistortMaps:
-    """Read a ``lenscal.maps/1`` file written by :func:`save_maps`."""
+    """Read a maps file written by :func:`save_maps` (.npz or OpenCV FileStorage)."""
+    if opencv_map_format(path) is not None:
+        return _load_filestorage(path)
     try:
         with np.load(path, allow_pickle=False) as z:
             d = {k: z[k] for k in z.files}
@@ -446,3 +497,39 @@ def load_maps(path) -> UndistortMaps:
     err = float(d["max_error_px"]) if "max_error_px" in d else 0.0
     return UndistortMaps(d["map_x"], d["map_y"], K, (w, h), tuple(int(v) for v in d["source_size"]),
                          d["valid"], d["solved"], err, info)
+
+
+def _load_filestorage(path) -> UndistortMaps:
+    if not Path(path).is_file():
+        raise InputError(f"maps file '{path}' does not exist")
+    try:
+        fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_READ)
+        ok = fs.isOpened()
+    except (cv2.error, SystemError):  # OpenCV's parse error reaches Python as either
+        raise InputError(f"maps file '{path}' is not an OpenCV FileStorage file (OpenCV cannot parse it)") from None
+    if not ok:
+        raise InputError(f"maps file '{path}' is not an OpenCV FileStorage file")
+    try:
+        missing = [k for k in ("format", "map_x", "map_y", "camera_matrix", "image_width", "image_height",
+                               "source_width", "source_height", "valid", "solved") if fs.getNode(k).empty()]
+        if missing:
+            raise InputError(f"maps file '{path}' is missing {', '.join(missing)}")
+        if fs.getNode("format").string() != FORMAT_MAPS:
+            raise InputError(f"maps file '{path}': `format` is {fs.getNode('format').string()!r}, "
+                             f"expected {FORMAT_MAPS!r}")
+        w, h = int(fs.getNode("image_width").real()), int(fs.getNode("image_height").real())
+        d = {k: fs.getNode(k).mat() for k in ("map_x", "map_y", "camera_matrix", "valid", "solved")}
+        source = (int(fs.getNode("source_width").real()), int(fs.getNode("source_height").real()))
+        err = 0.0 if fs.getNode("max_error_px").empty() else float(fs.getNode("max_error_px").real())
+        info = {} if fs.getNode("info").empty() else json.loads(fs.getNode("info").string())
+    finally:
+        fs.release()
+    for k, dt in (("map_x", np.float32), ("map_y", np.float32), ("valid", np.uint8), ("solved", np.uint8)):
+        if d[k] is None or d[k].shape != (h, w) or d[k].dtype != dt:
+            got = "nothing" if d[k] is None else f"{d[k].dtype} {d[k].shape}"
+            raise InputError(f"maps file '{path}': `{k}` must be {np.dtype(dt).name} {(h, w)}, got {got}")
+    K = d["camera_matrix"]
+    if K is None or K.shape != (3, 3):
+        raise InputError(f"maps file '{path}': `camera_matrix` must be 3x3")
+    return UndistortMaps(d["map_x"], d["map_y"], np.asarray(K, float), (w, h), source, d["valid"].astype(bool),
+                         d["solved"].astype(bool), err, info)

@@ -93,12 +93,14 @@ def undistort_files(calib, files, out_dir, maps, *, first=None, quiet=()):
 
 def _cmd_undistort(args) -> int:
     from ..calibration import load_model
-    from ..remap import save_maps, undistort_maps
+    from ..remap import opencv_map_format, save_maps, undistort_maps
     calib = load_model(args.model)
     out_dir = Path(args.output)
     if out_dir.exists() and not out_dir.is_dir():
         raise InputError(f"--output '{out_dir}' exists and is not a folder")
     check_alpha(args.alpha)
+    if args.save_maps:
+        opencv_map_format(args.save_maps)  # a name OpenCV could not read back fails before any work
     images = image_files(args.images)  # files, or folders of them
     output_image_names(images)  # no two written under one name
     first = read_raw(images[0])  # fail early on an unreadable first image
@@ -160,5 +162,7 @@ def register_cli(sub) -> None:
     u.add_argument("--alpha", type=float, metavar="A",
                    help="output camera like getOptimalNewCameraMatrix: 0 = every output pixel valid, "
                         "1 = every source pixel kept (default: keep the model's K)")
-    u.add_argument("--save-maps", metavar="FILE", help="also save the remap tables (.npz)")
+    u.add_argument("--save-maps", metavar="FILE",
+                   help="also save the remap tables: .npz, or OpenCV FileStorage (.yml, .xml, .json, each "
+                        "optionally .gz) that cv::remap applies exactly, residual field included")
     u.set_defaults(run=_cmd_undistort)
