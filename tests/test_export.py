@@ -353,12 +353,12 @@ def test_the_warning_is_for_an_unfaithful_export_only_and_names_the_residual_fie
         assert not conv.faithful
         w = export_warning(calib, conv)
         assert f"off by {conv.board_rms_px:.3g} px RMS, up to {conv.board_max_px:.3g} px, inside the boards' hull" in w
-        assert "residual field" not in w
+        assert "residual field" not in w and "--exportable opencv" in w
         assert f"# WARNING: {w}" in _header_comments(calib, conv)
     # lenscal's residual field is what no OpenCV model carries: the warning says so, and how to do without
     spline = SimpleNamespace(distortion=SimpleNamespace(name="spline"))
     w = export_warning(spline, _fake_conversion(14, 0.115, 0.287, 0.13))
-    assert "residual field" in w and "--residual none" in w
+    assert "residual field" in w and "--exportable" in w and "--save-maps" in w
     # without poses the whole image is what counts
     no_hull = OpenCVConversion(faithful.model, faithful.camera_matrix, (640, 480), 0.3, 0.9, 0.5, False, 100)
     assert not no_hull.faithful and "over the image" in export_warning(calib, no_hull)

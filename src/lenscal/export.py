@@ -548,12 +548,12 @@ def export_warning(calib: Calibration, conv: OpenCVConversion) -> str | None:
     rms, mx = conv.region_errors
     line = (f"the {conv.label} model is off by {rms:.3g} px RMS, up to {mx:.3g} px, {where} (faithful: at most "
             f"{FAITHFUL_RMS_PX:g} px RMS and {FAITHFUL_MAX_PX:g} px max): use the lenscal model (json) where accuracy "
-            f"matters")
+            f"matters, or `lenscal calibrate --exportable opencv` (or `ros`), which chooses among the models the "
+            f"format carries")
     if calib.distortion.name == "spline":
-        line += ("; no OpenCV model carries lenscal's residual field (the spline on top of the parametric model): "
-                 "`lenscal calibrate --residual none` fits the parametric model alone, which an export may carry "
-                 "(its conversion error is printed); for images, `lenscal undistort --save-maps maps.yml.gz` "
-                 "writes remap tables OpenCV reads that carry the whole model")
+        line += ("; no OpenCV model carries lenscal's residual field (the spline on top of the parametric model); "
+                 "for images, `lenscal undistort --save-maps maps.yml.gz` writes remap tables OpenCV reads that "
+                 "carry the whole model")
     return line
 
 

@@ -33,7 +33,7 @@ def option_value(text):
 
 
 FIT_FLAGS = ("model", "radial", "centre_sigma", "scale", "refine", "loss", "f_scale", "max_iter", "outliers",
-             "residual")
+             "residual", "exportable")
 
 
 def fit_options(args) -> dict:
@@ -89,6 +89,10 @@ def add_fit_options(p):
                    help="hmldc: a smooth residual field (cubic B-spline over the image) on top of the model: 'spline' "
                         "always, 'auto' when held-out views say it helps (--set residual_cells=[nx,ny], default 8 "
                         "along u)")
+    g.add_argument("--exportable", choices=["opencv", "ros"],
+                   help="hmldc: choose the model among those `lenscal export --format opencv|ros` writes faithfully "
+                        "(0.1 px RMS, 0.5 px max inside the boards' hull; no residual field); a forced model gets a "
+                        "warning when the format does not carry it")
     g.add_argument("--set", action="append", metavar="KEY=VALUE",
                    help="any other method option, e.g. --set variant=rational for fccm (repeatable)")
 

@@ -25,6 +25,7 @@ from .select import BASE_MEMBER, check_support, describe, fit_from_anchor, selec
 from .spread import model_spread, spread_warning
 from .fit import fit_homography_constrained, theta_uncertainty
 from .validate import method_entry
+from .exportable import FORMATS as EXPORT_FORMATS, conversion_of, restrict_selection
 
 __all__ = ["hmldc"]
 
@@ -32,7 +33,7 @@ __all__ = ["hmldc"]
 @method_entry
 def hmldc(obs: Observations, *, model="auto", radial=None, tangential=None, prism=None, num=None, den=None,
           fix_centre=False, centre_sigma="auto", scale="auto", refine="full", loss="linear", f_scale=1.0,
-          max_iter=200, outliers="reject", residual=None, residual_cells=None) -> Calibration:
+          max_iter=200, outliers="reject", residual=None, residual_cells=None, exportable=None) -> Calibration:
     """Homography-constrained metric lens-distortion calibration (the default method).
 
     The distortion first, from the board's metric structure: the closed-form start (per-view
@@ -76,21 +77,33 @@ def hmldc(obs: Observations, *, model="auto", radial=None, tangential=None, pris
         on top of the chosen or forced model: "spline" always, "auto" when leave-one-view-out
         held-out views are predicted better by more than one standard error and 2 % and it is
         one-to-one (listed in ``diagnostics["model_selection"]``), "none" never; None (default):
-        "auto" when the model is chosen from the data and :data:`FIELD_BY_DEFAULT`, else none.
+        "auto" when the model is chosen from the data, ``exportable`` is None and
+        :data:`FIELD_BY_DEFAULT`, else none.
     residual_cells : (nx, ny) or None
         The field's grid (None: 8 cells along u, about square).
+    exportable : None, "opencv" or "ros"
+        The model chosen among those the format's file reproduces faithfully (inside the boards'
+        hull to 0.1 px RMS and 0.5 px max, :mod:`lenscal.methods.exportable`; no residual field);
+        with a forced model, a warning when the format does not carry it.
     """
     t0 = time.perf_counter()
     options = dict(model=model, radial=radial, tangential=tangential, prism=prism, num=num, den=den,
                    fix_centre=fix_centre, centre_sigma=centre_sigma, scale=scale, refine=refine, loss=loss,
                    f_scale=f_scale, max_iter=max_iter, outliers=outliers, residual=residual,
-                   residual_cells=residual_cells)
+                   residual_cells=residual_cells, exportable=exportable)
+    if exportable not in (None,) + EXPORT_FORMATS:
+        raise InputError(f"option `exportable` must be None, 'opencv' or 'ros', got {exportable!r}")
+    if exportable is not None and residual in ("spline", "auto"):
+        raise InputError(f"option `exportable` and residual={residual!r} exclude each other: no OpenCV or ROS model "
+                         f"carries the residual field")
     if refine not in ("none", "full", None):
         raise InputError(f"option `refine` must be 'none' or 'full', got {refine!r}")
     if residual not in (None, "none", "spline", "auto"):
         raise InputError(f"option `residual` must be None, 'none', 'spline' or 'auto', got {residual!r}")
     if residual in ("spline", "auto") and refine != "full":
         raise InputError("option `residual` needs refine='full'")
+    if exportable is not None and refine != "full":
+        raise InputError("option `exportable` needs refine='full'")
     if outliers not in ("reject", "keep"):
         raise InputError(f"option `outliers` must be 'reject' or 'keep', got {outliers!r}")
     check_int(max_iter, "option `max_iter`", 1)
@@ -132,10 +145,14 @@ def hmldc(obs: Observations, *, model="auto", radial=None, tangential=None, pris
             rf0 = fit_full(obs, base_template, **ro)[0]
         obs_in = without(obs, mask) if mask is not None and mask.any() else obs
         sel = select_model(obs_in, scale=scale, refine_options=ro, base=(base_config, rf0))
+        if exportable is not None:
+            sel, record = restrict_selection(obs_in, sel, exportable)
         rf = sel.refinement
         if reject:  # and again with the chosen model
             rf, mask, dist = clean(obs, lambda: rf, refit, mask=mask)
         diag["model_selection"] = sel.table(sum(v.count for v in obs_in.views))
+        if exportable is not None:
+            diag["model_selection"]["exportable"] = record
         # the selection's dense check holds unless the outliers changed the fit (its corners are obs_in's)
         one = sel.chosen.one_to_one if rf is sel.refinement else \
             check_one_to_one(rf.model, obs.image_size, observed=without(obs, mask).corners().reshape(-1, 2))
@@ -153,8 +170,15 @@ def hmldc(obs: Observations, *, model="auto", radial=None, tangential=None, pris
         support = check_support(obs if mask is None else without(obs, mask), rf, family, config)
         if support:
             warnings.append(support)
+        if exportable is not None:
+            conv = conversion_of(obs if mask is None else without(obs, mask), rf, exportable)
+            if isinstance(conv, str) or not conv.faithful:
+                what = conv if isinstance(conv, str) else "{:.3g} px RMS, up to {:.3g} px".format(*conv.region_errors)
+                warnings.append(f"the {exportable} format does not carry the forced {describe(family, config)} model "
+                                f"faithfully ({what}); without the model options the choice is among the models it "
+                                f"carries")
     field = residual if residual in ("spline", "auto") else ("auto" if residual is None and auto and FIELD_BY_DEFAULT
-                                                             else None)
+                                                             and exportable is None else None)
     obs_fit = obs if mask is None or not mask.any() else without(obs, mask)  # the inliers
     hull = convex_hull(obs_fit.corners().reshape(-1, 2))  # for the spread and the field uncertainty
     if auto:  # about the parametric choice, before a residual field: its tied members tie with it

@@ -66,8 +66,8 @@ from .common import fit_full, model_template, refine
 from .extrapolation import INNER_QUANTILE, outer_energies
 from .fit import fit_closed_form
 
-__all__ = ["select_model", "fit_from_anchor", "Selection", "sum_se", "ladder", "neighbours", "describe", "check_support", "RICHEST", "BASE_MEMBER",
-           "MIN_CV_VIEWS", "data_half_angle"]
+__all__ = ["select_model", "fit_from_anchor", "Selection", "sum_se", "ladder", "neighbours", "describe", "check_support",
+           "RICHEST", "BASE_MEMBER", "MIN_CV_VIEWS", "data_half_angle", "choose_among", "is_one_to_one", "tied_with"]
 
 MIN_CV_VIEWS = 6   # each training split keeps at least 5 views
 MIN_SUPPORT_VIEWS = 4  # a forced model is questioned by leave-one-view-out from 4 views (a warning only)
@@ -112,6 +112,9 @@ class Selection:
     notes: list = field(default_factory=list)
     n_outer: int = 0   # outer corners of the extrapolation test (0: not run)
     tied: list = field(default_factory=list)  # other admissible fitted members neither it nor they beat by the margin
+    n_obs: int = 0         # corners the candidates were scored on
+    with_cv: bool = True   # scored by cross-validation (else the BIC)
+    wide_lens: bool = False  # the wide-lens rule of :func:`choose_among`
 
     def table(self, n_corners) -> dict:
         """JSON data for ``diagnostics["model_selection"]``: one row per candidate."""
@@ -493,10 +496,31 @@ def select_model(obs, *, scale="auto", refine_options=None, families=("polynomia
         pick, n_outer = _extrapolation_tie_break(obs, pick, members, n_obs, refine_options, observed, notes)
     for f, r in reasons.items():
         notes.append(f"{f} family: {r}")
-    tied = [c for c in table.values() if c is not pick and c.fitted is not None and c.one_to_one is not None
-            and c.one_to_one.ok and not _better(pick, c, n_obs, with_cv) and not _better(c, pick, n_obs, with_cv)]
+    tied = tied_with(pick, table.values(), n_obs, with_cv)
     return Selection(refinement=pick.fitted, chosen=pick, candidates=list(table.values()), criterion=criterion,
-                     notes=notes, n_outer=n_outer, tied=tied)
+                     notes=notes, n_outer=n_outer, tied=tied, n_obs=n_obs, with_cv=with_cv, wide_lens=wide_lens)
+
+
+def tied_with(pick, cands, n_obs, with_cv):
+    """The admissible fitted candidates other than ``pick`` that neither it nor they beat by the margin."""
+    return [c for c in cands if c is not pick and c.fitted is not None and c.one_to_one is not None
+            and c.one_to_one.ok and not _better(pick, c, n_obs, with_cv) and not _better(c, pick, n_obs, with_cv)]
+
+
+def choose_among(cands, n_obs, with_cv, wide_lens):
+    """The selection's rule over fitted candidates ``cands``: each family's choice (the simplest its
+    best member does not beat by the margin), then the choice among the families' (on a wide lens
+    the wide families' stands unless the polynomial's is better by the margin). The extrapolation
+    tie-break among tied wide members is not re-run (it refits)."""
+    finalists = []
+    for family in dict.fromkeys(c.family for c in cands):
+        finalists.append(_within_margin_of_best([c for c in cands if c.family == family], n_obs, with_cv))
+    return _final_choice(finalists, n_obs, with_cv, wide_lens)
+
+
+def is_one_to_one(c, obs) -> bool:
+    """The dense one-to-one check of candidate ``c`` (as for the selection's pick), cached in it."""
+    return _admissible(c, obs, obs.corners().reshape(-1, 2), dense=True)
 
 
 MAX_TIED = 5  # the extrapolation test refits at most this many tied members (the simplest)

@@ -1,0 +1,101 @@
+"""Choosing the model among those a file format carries (hmldc's ``exportable="opencv"|"ros"``).
+
+lenscal's families are closed form in the undistort direction with their own centre; OpenCV's and
+ROS's models are distort-direction polynomials about the principal point, so an export is a fit
+(:func:`lenscal.export.best_conversion`) and may not reproduce the model: a residual field never,
+thin-prism terms (which pull lenscal's centre away from the principal point) rarely, ROS has no
+thin prism at all. A user who needs the file asks for it: the chosen model is then the selection's
+choice when its export is *faithful* (inside the boards' hull to 0.1 px RMS and 0.5 px max, the
+export's own rule), else the selection's rule (:func:`lenscal.methods.select.choose_among`) over
+the fitted one-to-one members left once each unfaithful choice is set aside, one conversion per
+try (at most :data:`MAX_TRIES`). When none of those is carried faithfully, the selection's choice
+stays, with a warning.
+"""
+from __future__ import annotations
+
+import dataclasses
+import time
+
+from ..errors import EstimationError
+from .common import finish
+from .select import choose_among, is_one_to_one, tied_with
+
+__all__ = ["FORMATS", "MAX_TRIES", "restrict_selection", "choose_exportable", "conversion_of", "exportable_note"]
+
+FORMATS = ("opencv", "ros")
+# conversions tried at most (each 0.7-7 s on the real files): members a format cannot carry tend to
+# fail alike (a simulated 136-degree fisheye: all 18 fitted members 0.23-0.27 px RMS for ROS)
+MAX_TRIES = 5
+
+
+def conversion_of(obs, rf, fmt):
+    """The conversion ``lenscal export --format fmt`` would write for refinement ``rf`` on ``obs``
+    (:func:`lenscal.export.best_conversion`), or the error message when none can be fitted."""
+    from ..export import best_conversion
+    calib = finish(obs, rf.model, rf.K, rf.rvecs, rf.tvecs, "hmldc", {}, {}, time.perf_counter())
+    try:
+        return best_conversion(calib, fmt)[0]
+    except EstimationError as e:
+        return str(e)
+
+
+def _row(c, conv):
+    if isinstance(conv, str):
+        return {"model": c.name, "faithful": False, "reason": conv}
+    rms, mx = conv.region_errors
+    return {"model": c.name, "faithful": conv.faithful, "written_as": conv.label, "rms_px": float(rms),
+            "max_px": float(mx), "fitted_over": conv.region}
+
+
+def choose_exportable(obs, sel, fmt):
+    """``(candidate, record)``: the selection ``sel``'s candidate that ``fmt`` carries faithfully
+    (see the module docstring) and the record for ``diagnostics["model_selection"]["exportable"]``
+    (each member tried, in order, with its conversion error; ``found`` False when none)."""
+    tried = []
+
+    def faithful(c):
+        conv = conversion_of(obs, c.fitted, fmt)
+        tried.append(_row(c, conv))
+        return not isinstance(conv, str) and conv.faithful
+
+    record = {"format": fmt, "tried": tried, "found": True}
+    if faithful(sel.chosen):
+        return sel.chosen, record
+    pool = [c for c in sel.candidates if c.fitted is not None and c is not sel.chosen
+            and (c.one_to_one is None or c.one_to_one.ok)]
+    while pool and len(tried) < MAX_TRIES:
+        c = choose_among(pool, sel.n_obs, sel.with_cv, sel.wide_lens)
+        pool.remove(c)
+        if is_one_to_one(c, obs) and faithful(c):
+            return c, record
+    record["found"] = False
+    return sel.chosen, record
+
+
+def exportable_note(record, chosen_name, first_name) -> str | None:
+    """One line on what the format restriction did (None: the selection's choice is carried)."""
+    fmt = record["format"]
+    if not record["found"]:
+        closest = min((r for r in record["tried"] if "rms_px" in r), key=lambda r: r["rms_px"], default=None)
+        extra = f" (the closest: {closest['model']}, {closest['rms_px']:.3g} px RMS)" if closest else ""
+        n = len(record["tried"])
+        what = "the only fitted model is not" if n == 1 else f"none of the {n} models tried is"
+        return (f"{what} carried faithfully by the {fmt} format{extra}: the choice stays {chosen_name} and its "
+                f"{fmt} export will carry a WARNING")
+    if chosen_name == first_name:
+        return None
+    return (f"the {fmt} format does not carry {first_name} faithfully: {chosen_name} chosen instead (the "
+            f"selection's rule over the models it carries; {len(record['tried'])} tried)")
+
+
+def restrict_selection(obs, sel, fmt):
+    """``(Selection, record)``: ``sel`` with its choice replaced by :func:`choose_exportable`'s (its
+    tied members recomputed about it) and the note of :func:`exportable_note` added."""
+    first = sel.chosen
+    chosen, record = choose_exportable(obs, sel, fmt)
+    note = exportable_note(record, chosen.name, first.name)
+    notes = sel.notes if note is None else [*sel.notes, note]
+    if chosen is first:
+        return dataclasses.replace(sel, notes=notes), record
+    return dataclasses.replace(sel, refinement=chosen.fitted, chosen=chosen, notes=notes,
+                               tied=tied_with(chosen, sel.candidates, sel.n_obs, sel.with_cv)), record

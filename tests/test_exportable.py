@@ -1,0 +1,153 @@
+"""The model chosen among those a file format carries (hmldc's ``exportable``)."""
+import json
+
+import numpy as np
+import pytest
+
+import lenscal
+from lenscal.cli.main import main
+from lenscal.errors import InputError
+from lenscal.evaluation.synthetic import simulate
+from lenscal.export import best_conversion
+from lenscal.methods import exportable as ex
+from lenscal.methods.candidates import Candidate
+from lenscal.methods.select import Selection, choose_among
+from lenscal.models.one_to_one import OneToOne
+
+
+@pytest.fixture(scope="module")
+def soft_obs():
+    return simulate("soft", 0.5, rng=0).train
+
+
+_OK = OneToOne(ok=True, grid_step_px=4.0, n_points=1000, outside_fraction=0.0, fold_fraction=0.0,
+               max_roundtrip_px=1e-9, region=None, reason=None)
+
+
+@pytest.fixture
+def selection():
+    """A cross-validated selection over six fitted polynomial members (made-up held-out energies over
+    20 views: radial 2-3 level, radial 1 worse, richer members a little better, noisily), radial 2
+    + tangential chosen; each member's ``fitted`` a stand-in the fake conversion recognises."""
+    rng = np.random.default_rng(5)
+    base = rng.uniform(90, 110, 20)
+    cands = []
+    for radial, gain in ((1, -30.0), (2, 0.0), (3, 0.3), (4, 1.5), (5, 1.6), (6, 1.7)):
+        c = Candidate("polynomial", {"radial": radial, "tangential": True, "prism": False}, radial + 2,
+                      heldout_sse=base - gain / 20 + rng.normal(0, 0.05, 20), train_sse=float(base.sum()))
+        c.fitted, c.one_to_one, c.checked_dense = object(), _OK, True
+        cands.append(c)
+    chosen = choose_among(cands, 1000, True, False)
+    return Selection(refinement=chosen.fitted, chosen=chosen, candidates=cands, criterion="cv", n_obs=1000,
+                     with_cv=True, wide_lens=False)
+
+
+class _Conv:
+    """A stand-in conversion: faithful or not."""
+
+    def __init__(self, ok):
+        self.faithful = ok
+        self.region_errors = (0.05, 0.2) if ok else (0.3, 1.0)
+        self.label = "OpenCV 8-coefficient"
+        self.region = "boards"
+
+
+def _faithful_only(monkeypatch, sel, names):
+    """Make ``conversion_of`` call the members named in ``names`` faithful, the others not; returns
+    the names it was asked about, in order."""
+    by_fit = {id(c.fitted): c.name for c in sel.candidates}
+    calls = []
+
+    def fake(obs, rf, fmt):
+        calls.append(by_fit[id(rf)])
+        return _Conv(by_fit[id(rf)] in names)
+    monkeypatch.setattr(ex, "conversion_of", fake)
+    return calls
+
+
+def test_a_faithfully_carried_choice_stays(monkeypatch, soft_obs, selection):
+    calls = _faithful_only(monkeypatch, selection, {selection.chosen.name})
+    sel, record = ex.restrict_selection(soft_obs, selection, "ros")
+    assert sel.chosen is selection.chosen and sel.notes == selection.notes
+    assert calls == [selection.chosen.name] and record["found"] and len(record["tried"]) == 1
+
+
+def test_an_unfaithful_choice_gives_way_to_the_rules_choice_among_the_rest(monkeypatch, soft_obs, selection):
+    others = [c for c in selection.candidates if c is not selection.chosen]
+    # the member the rule takes second is not carried either: the third try is the rule's choice without both
+    second = choose_among(others, selection.n_obs, True, False)
+    rest = [c for c in others if c is not second]
+    third = choose_among(rest, selection.n_obs, True, False)
+    assert len({selection.chosen.name, second.name, third.name}) == 3
+    calls = _faithful_only(monkeypatch, selection, {c.name for c in rest})
+    sel, record = ex.restrict_selection(soft_obs, selection, "ros")
+    assert calls == [selection.chosen.name, second.name, third.name]
+    assert sel.chosen is third and sel.refinement is third.fitted and record["found"]
+    assert [r["faithful"] for r in record["tried"]] == [False, False, True]
+    assert sel.notes[-1].startswith(f"the ros format does not carry {selection.chosen.name} faithfully: "
+                                    f"{third.name} chosen instead")
+    assert selection.chosen is not third  # the selection given is not changed
+    assert all(c is not third for c in sel.tied)
+
+
+def test_nothing_carried_keeps_the_choice_and_says_so(monkeypatch, soft_obs, selection):
+    calls = _faithful_only(monkeypatch, selection, set())
+    sel, record = ex.restrict_selection(soft_obs, selection, "opencv")
+    assert sel.chosen is selection.chosen and not record["found"]
+    assert len(calls) == ex.MAX_TRIES < len(selection.candidates)
+    assert sel.notes[-1].startswith(f"none of the {ex.MAX_TRIES} models tried is carried faithfully by the opencv "
+                                    f"format") and "WARNING" in sel.notes[-1]
+    alone = Selection(refinement=selection.refinement, chosen=selection.chosen, candidates=[selection.chosen],
+                      criterion="cv", n_obs=1000)
+    sel, record = ex.restrict_selection(soft_obs, alone, "ros")
+    assert sel.chosen is selection.chosen and len(record["tried"]) == 1
+    assert sel.notes[-1].startswith("the only fitted model is not carried faithfully by the ros format")
+
+
+def test_the_calibration_is_what_the_format_carries(soft_obs):
+    """End to end, real conversions: the written ROS file reproduces the calibration, no residual field."""
+    c = lenscal.calibrate(soft_obs, exportable="ros")
+    record = c.diagnostics["model_selection"]["exportable"]
+    assert record["format"] == "ros" and record["found"]
+    assert c.distortion.name != "spline"
+    conv, _ = best_conversion(c, "ros")
+    assert conv.faithful
+    default = lenscal.calibrate(soft_obs)
+    assert default.diagnostics["model_selection"]["chosen"] == c.diagnostics["model_selection"]["chosen"]
+
+
+def test_a_forced_model_the_format_does_not_carry_is_warned_about(sim_hard):
+    c = lenscal.calibrate(sim_hard.train, radial=2, prism=True, exportable="ros")
+    conv, _ = best_conversion(c, "ros")
+    warned = [w for w in c.diagnostics.get("warnings", []) if "ros format does not carry the forced" in w]
+    assert bool(warned) == (not conv.faithful)
+    assert not conv.faithful  # ROS has no thin prism: this fit's terms are not carried to 0.1 px
+
+
+def test_bad_options_are_refused(soft_obs, tmp_path, capsys):
+    with pytest.raises(InputError, match="exportable"):
+        lenscal.calibrate(soft_obs, exportable="matlab")
+    with pytest.raises(InputError, match="residual"):
+        lenscal.calibrate(soft_obs, exportable="ros", residual="spline")
+    with pytest.raises(InputError, match="refine"):
+        lenscal.calibrate(soft_obs, exportable="opencv", refine="none")
+    obs_file = tmp_path / "obs.json"
+    lenscal.save_observations(soft_obs, obs_file)
+    assert main(["calibrate", "--observations", str(obs_file), "--exportable", "ros", "--residual", "auto",
+                 "--output", str(tmp_path / "m.json")]) == 2
+    assert "residual" in capsys.readouterr().err and not (tmp_path / "m.json").exists()
+
+
+@pytest.mark.slow
+def test_a_fisheye_gets_a_ros_file_that_carries_it(shared_data, tmp_path):
+    """fisheye-stereo-left: the default's fisheye radial 0 + tangential is not carried by ROS (8
+    coefficients: 0.14 px RMS inside the hull); the restricted choice is (about 15 s: each try fits
+    ROS's three models to a 960 x 600 image)."""
+    obs = shared_data / "fisheye-stereo-left" / "corners.opencv.json"
+    model = tmp_path / "m.json"
+    assert main(["calibrate", "--observations", str(obs), "--exportable", "ros", "--output", str(model)]) == 0
+    m = json.loads(model.read_text())
+    record = m["diagnostics"]["model_selection"]["exportable"]
+    assert record["found"] and not record["tried"][0]["faithful"] and record["tried"][-1]["faithful"]
+    assert record["tried"][-1]["model"] == m["diagnostics"]["model_selection"]["chosen"]
+    assert record["tried"][-1]["rms_px"] <= 0.1 and record["tried"][-1]["max_px"] <= 0.5
