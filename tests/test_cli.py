@@ -166,11 +166,6 @@ def test_evaluate_export_undistort(simdir, tmp_path, capsys):
     assert "board" in capsys.readouterr().err
 
 
-def _load_model(path):
-    from lenscal.calibration import load_model
-    return load_model(path)
-
-
 def test_undistort_images(tmp_path, capsys):
     cv2 = pytest.importorskip("cv2")
     from lenscal.calibration import Calibration, save_model
@@ -195,7 +190,7 @@ def test_undistort_images(tmp_path, capsys):
     assert main(["undistort", "--model", str(tmp_path / "m.json"), str(tmp_path / "a.png"), "--output", str(out),
                  "--save-maps", str(tmp_path / "maps.xml.gz")]) == 0
     fs = cv2.FileStorage(str(tmp_path / "maps.xml.gz"), cv2.FILE_STORAGE_READ)
-    ref = undistort_maps(_load_model(tmp_path / "m.json"))
+    ref = undistort_maps(load_model(tmp_path / "m.json"))
     np.testing.assert_array_equal(fs.getNode("map_x").mat(), ref.map_x)
     fs.release()
     assert load_maps(tmp_path / "maps.xml.gz").size == (640, 480)

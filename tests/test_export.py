@@ -1,5 +1,6 @@
 """Exports (lenscal.export): OpenCV FileStorage, ROS camera_info, model JSON; the OpenCV
 conversion of the paper's polynomial model and its honestly reported error."""
+import dataclasses
 import json
 import os
 from types import SimpleNamespace
@@ -353,10 +354,23 @@ def test_the_warning_is_for_an_unfaithful_export_only_and_names_the_residual_fie
         assert not conv.faithful
         w = export_warning(calib, conv)
         assert f"off by {conv.board_rms_px:.3g} px RMS, up to {conv.board_max_px:.3g} px, inside the boards' hull" in w
-        assert "residual field" not in w and "--exportable opencv" in w
+        assert "residual field" not in w and "--exportable" not in w  # not a model chosen by hmldc
         assert f"# WARNING: {w}" in _header_comments(calib, conv)
+    # hmldc's choice from the data: the warning names `--exportable`, or what it found when used
+    bad = _fake_conversion(12, 0.13, 0.29, 0.2)
+    auto = dataclasses.replace(calib, method="hmldc", options={"model": "auto"})
+    assert "--exportable opencv` (or `ros`)" in export_warning(auto, bad)
+    forced = dataclasses.replace(auto, options={"model": "auto", "radial": 3})
+    assert "--exportable" not in export_warning(forced, bad)
+    for_cv = dataclasses.replace(auto, options={"exportable": "opencv"},
+                                 diagnostics={"model_selection": {"exportable": {"found": True}}})
+    assert "chosen for the opencv format: `lenscal calibrate --exportable ros`" in export_warning(for_cv, bad)
+    for found in ({"found": False}, {"found": True, "final": {"faithful": False}}):
+        none = dataclasses.replace(auto, options={"exportable": "ros"},
+                                   diagnostics={"model_selection": {"exportable": found}})
+        assert "chosen with `--exportable ros` and no model the selection fitted" in export_warning(none, bad)
     # lenscal's residual field is what no OpenCV model carries: the warning says so, and how to do without
-    spline = SimpleNamespace(distortion=SimpleNamespace(name="spline"))
+    spline = SimpleNamespace(distortion=SimpleNamespace(name="spline"), method="hmldc", options={})
     w = export_warning(spline, _fake_conversion(14, 0.115, 0.287, 0.13))
     assert "residual field" in w and "--exportable" in w and "--save-maps" in w
     # without poses the whole image is what counts

@@ -104,16 +104,40 @@ def test_nothing_carried_keeps_the_choice_and_says_so(monkeypatch, soft_obs, sel
     assert sel.notes[-1].startswith("the only fitted model is not carried faithfully by the ros format")
 
 
+def test_on_a_wide_lens_the_extrapolation_scores_at_hand_decide_among_tied_members(monkeypatch, soft_obs):
+    """Tied wide members (held-out energies equal to noise): after the unfaithful choice, the one that
+    predicted the outer corners best by the margin is tried, not merely the simplest."""
+    rng = np.random.default_rng(2)
+    base = rng.uniform(90, 110, 20)
+    cands = []
+    for radial, outer in ((0, 50.0), (1, 80.0), (2, 20.0), (3, 21.0)):
+        c = Candidate("fisheye", {"radial": radial, "tangential": True}, radial + 3,
+                      heldout_sse=base + rng.normal(0, 0.01, 20), train_sse=float(base.sum()))
+        c.fitted, c.one_to_one, c.checked_dense = object(), _OK, True
+        c.outer_sse = np.full(8, outer) + rng.normal(0, 0.1, 8)
+        cands.append(c)
+    sel = Selection(refinement=cands[0].fitted, chosen=cands[0], candidates=cands, criterion="cv", n_obs=1000,
+                    with_cv=True, wide_lens=True)
+    assert choose_among(cands[1:], 1000, True, True) is cands[1]  # parsimony alone: radial 1, extrapolating worst
+    calls = _faithful_only(monkeypatch, sel, {c.name for c in cands[1:]})
+    new, _ = ex.restrict_selection(soft_obs, sel, "ros")
+    assert calls == [cands[0].name, cands[2].name] and new.chosen is cands[2]
+
+
 def test_the_calibration_is_what_the_format_carries(soft_obs):
     """End to end, real conversions: the written ROS file reproduces the calibration, no residual field."""
     c = lenscal.calibrate(soft_obs, exportable="ros")
     record = c.diagnostics["model_selection"]["exportable"]
     assert record["format"] == "ros" and record["found"]
-    assert c.distortion.name != "spline"
     conv, _ = best_conversion(c, "ros")
-    assert conv.faithful
+    assert conv.faithful and record["tried"][0]["faithful"]
+    assert conv.region_errors[0] == pytest.approx(record["tried"][0]["rms_px"], rel=1e-9)
     default = lenscal.calibrate(soft_obs)
     assert default.diagnostics["model_selection"]["chosen"] == c.diagnostics["model_selection"]["chosen"]
+    # the default tries the residual field (a row in its table); the choice for a format does not
+    def field_rows(calib):
+        return [r for r in calib.diagnostics["model_selection"]["candidates"] if r["family"] == "spline"]
+    assert field_rows(default) and not field_rows(c)
 
 
 def test_a_forced_model_the_format_does_not_carry_is_warned_about(sim_hard):

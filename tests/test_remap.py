@@ -416,6 +416,7 @@ def test_opencv_maps_round_trip(tmp_path, wide_maps, name):
     assert (p.read_bytes()[:2] == b"\x1f\x8b") == name.endswith(".gz")
     with pytest.raises(InputError, match="lowercase"):  # OpenCV could not read it back
         save_maps(wide_maps, tmp_path / "maps.yml.GZ")
+    assert [f.name for f in tmp_path.iterdir()] == [name]
 
 
 def test_opencv_maps_are_what_cv_remap_applies(tmp_path, hard, wide_maps):
@@ -456,6 +457,23 @@ def test_load_opencv_maps_errors(tmp_path, hard_maps):
     (tmp_path / "m2.xml").write_text(text)
     with pytest.raises(InputError, match="other/2"):
         load_maps(tmp_path / "m2.xml")
+    # a matrix whose data do not match its header, a map of the wrong size, an info that is not JSON
+    text = (tmp_path / "m.xml").read_text()
+    (tmp_path / "m3.xml").write_text(text.replace("<rows>480</rows>", "<rows>470</rows>", 1))
+    with pytest.raises(InputError, match="m3.xml"):
+        load_maps(tmp_path / "m3.xml")
+    fs = cv2.FileStorage(str(tmp_path / "m4.yml"), cv2.FILE_STORAGE_WRITE)
+    for k, v in (("format", "lenscal.maps/1"), ("map_x", np.zeros((4, 5), np.float32)),
+                 ("map_y", np.zeros((4, 5), np.float32)), ("camera_matrix", np.eye(3)), ("image_width", 6),
+                 ("image_height", 4), ("source_width", 6), ("source_height", 4), ("valid", np.ones((4, 5), np.uint8)),
+                 ("solved", np.ones((4, 5), np.uint8)), ("info", "{not json")):
+        fs.write(k, v)
+    fs.release()
+    with pytest.raises(InputError, match="m4.yml.*not a valid lenscal maps file"):
+        load_maps(tmp_path / "m4.yml")
+    (tmp_path / "m5.yml").write_text((tmp_path / "m4.yml").read_text().replace('"{not json"', '"{}"'))
+    with pytest.raises(InputError, match="`map_x` must be float32 \\(4, 6\\), got float32 \\(4, 5\\)"):
+        load_maps(tmp_path / "m5.yml")
 
 
 def test_load_maps_errors(tmp_path):

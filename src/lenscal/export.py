@@ -548,13 +548,31 @@ def export_warning(calib: Calibration, conv: OpenCVConversion) -> str | None:
     rms, mx = conv.region_errors
     line = (f"the {conv.label} model is off by {rms:.3g} px RMS, up to {mx:.3g} px, {where} (faithful: at most "
             f"{FAITHFUL_RMS_PX:g} px RMS and {FAITHFUL_MAX_PX:g} px max): use the lenscal model (json) where accuracy "
-            f"matters, or `lenscal calibrate --exportable opencv` (or `ros`), which chooses among the models the "
-            f"format carries")
+            f"matters{_exportable_hint(calib)}")
     if calib.distortion.name == "spline":
         line += ("; no OpenCV model carries lenscal's residual field (the spline on top of the parametric model); "
                  "for images, `lenscal undistort --save-maps maps.yml.gz` writes remap tables OpenCV reads that "
                  "carry the whole model")
     return line
+
+
+def _exportable_hint(calib) -> str:
+    """What ``export_warning`` suggests about hmldc's ``exportable``: the option, for a model chosen
+    from the data without it; what it found, for one chosen with it; nothing for a forced model."""
+    opts = getattr(calib, "options", None) or {}
+    if getattr(calib, "method", "") != "hmldc" or opts.get("model", "auto") != "auto" or any(
+            opts.get(k) is not None for k in ("radial", "tangential", "prism", "num", "den")):
+        return ""
+    used = opts.get("exportable")
+    if used is None:
+        return ", or `lenscal calibrate --exportable opencv` (or `ros`), which chooses among the models the format carries"
+    record = (getattr(calib, "diagnostics", None) or {}).get("model_selection", {}).get("exportable", {})
+    if not record.get("found", True) or record.get("final", {}).get("faithful") is False:
+        return (f"; it was chosen with `--exportable {used}` and no model the selection fitted is carried "
+                f"faithfully (diagnostics.model_selection.exportable)")
+    if used == "opencv":  # exported for ROS, whose models are among OpenCV's
+        return "; it was chosen for the opencv format: `lenscal calibrate --exportable ros` chooses for ROS"
+    return ""
 
 
 def _header_comments(calib, conv):

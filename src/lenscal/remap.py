@@ -409,6 +409,7 @@ def undistort_image(image, maps: UndistortMaps, *, interpolation="linear", borde
 # --------------------------------------------------------------------------- files
 # OpenCV FileStorage suffixes (each also gzipped): maps any OpenCV (C++, Python) reads and remaps with
 OPENCV_MAP_SUFFIXES = (".yml", ".yaml", ".xml", ".json")
+_MAX_INFO = 4000  # characters: OpenCV's FileStorage writes strings up to 4096 (the maps' info is ~200)
 
 
 def opencv_map_format(path) -> str | None:
@@ -462,9 +463,10 @@ def _filestorage_bytes(maps, suffix, gz) -> bytes:
     fs.write("valid", maps.valid.astype(np.uint8))
     fs.write("solved", maps.solved.astype(np.uint8))
     fs.write("max_error_px", float(maps.max_error_px))
-    fs.write("info", json.dumps(maps.info))
+    info = json.dumps(maps.info)
+    fs.write("info", info if len(info) <= _MAX_INFO else json.dumps({"truncated": True}))
     data = fs.releaseAndGetString().encode("utf-8")
-    return gzip.compress(data, mtime=0) if gz else data
+    return gzip.compress(data, compresslevel=6, mtime=0) if gz else data
 
 
 def load_maps(path) -> UndistortMaps:
@@ -510,20 +512,28 @@ def _load_filestorage(path) -> UndistortMaps:
     if not ok:
         raise InputError(f"maps file '{path}' is not an OpenCV FileStorage file")
     try:
-        missing = [k for k in ("format", "map_x", "map_y", "camera_matrix", "image_width", "image_height",
-                               "source_width", "source_height", "valid", "solved") if fs.getNode(k).empty()]
-        if missing:
-            raise InputError(f"maps file '{path}' is missing {', '.join(missing)}")
-        if fs.getNode("format").string() != FORMAT_MAPS:
-            raise InputError(f"maps file '{path}': `format` is {fs.getNode('format').string()!r}, "
-                             f"expected {FORMAT_MAPS!r}")
-        w, h = int(fs.getNode("image_width").real()), int(fs.getNode("image_height").real())
-        d = {k: fs.getNode(k).mat() for k in ("map_x", "map_y", "camera_matrix", "valid", "solved")}
-        source = (int(fs.getNode("source_width").real()), int(fs.getNode("source_height").real()))
-        err = 0.0 if fs.getNode("max_error_px").empty() else float(fs.getNode("max_error_px").real())
-        info = {} if fs.getNode("info").empty() else json.loads(fs.getNode("info").string())
+        return _read_filestorage(fs, path)
+    except (cv2.error, SystemError, ValueError) as e:  # a matrix or the info text that does not parse
+        reason = str(e).strip().splitlines()[-1] if str(e).strip() else type(e).__name__
+        raise InputError(f"maps file '{path}' is not a valid lenscal maps file ({reason})") from None
     finally:
         fs.release()
+
+
+def _read_filestorage(fs, path) -> UndistortMaps:
+    """The maps in the open FileStorage ``fs`` (errors name ``path``)."""
+    missing = [k for k in ("format", "map_x", "map_y", "camera_matrix", "image_width", "image_height",
+                           "source_width", "source_height", "valid", "solved") if fs.getNode(k).empty()]
+    if missing:
+        raise InputError(f"maps file '{path}' is missing {', '.join(missing)}")
+    if fs.getNode("format").string() != FORMAT_MAPS:
+        raise InputError(f"maps file '{path}': `format` is {fs.getNode('format').string()!r}, "
+                         f"expected {FORMAT_MAPS!r}")
+    w, h = int(fs.getNode("image_width").real()), int(fs.getNode("image_height").real())
+    d = {k: fs.getNode(k).mat() for k in ("map_x", "map_y", "camera_matrix", "valid", "solved")}
+    source = (int(fs.getNode("source_width").real()), int(fs.getNode("source_height").real()))
+    err = 0.0 if fs.getNode("max_error_px").empty() else float(fs.getNode("max_error_px").real())
+    info = {} if fs.getNode("info").empty() else json.loads(fs.getNode("info").string())
     for k, dt in (("map_x", np.float32), ("map_y", np.float32), ("valid", np.uint8), ("solved", np.uint8)):
         if d[k] is None or d[k].shape != (h, w) or d[k].dtype != dt:
             got = "nothing" if d[k] is None else f"{d[k].dtype} {d[k].shape}"

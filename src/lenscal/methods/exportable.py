@@ -6,10 +6,14 @@ ROS's models are distort-direction polynomials about the principal point, so an 
 thin-prism terms (which pull lenscal's centre away from the principal point) rarely, ROS has no
 thin prism at all. A user who needs the file asks for it: the chosen model is then the selection's
 choice when its export is *faithful* (inside the boards' hull to 0.1 px RMS and 0.5 px max, the
-export's own rule), else the selection's rule (:func:`lenscal.methods.select.choose_among`) over
-the fitted one-to-one members left once each unfaithful choice is set aside, one conversion per
-try (at most :data:`MAX_TRIES`). When none of those is carried faithfully, the selection's choice
-stays, with a warning.
+export's own rule), else the selection's rule (:func:`lenscal.methods.select.choose_among`; on a
+wide lens the extrapolation scores the selection already holds decide among tied members,
+:func:`lenscal.methods.select.prefer_extrapolating`) over the fitted one-to-one members left once
+each unfaithful choice is set aside, one conversion per try (at most :data:`MAX_TRIES`). Only
+fitted members are tried: with fewer views than cross-validation needs the selection fits little
+more than its pick, so there the restriction mostly reports. When none is carried faithfully, the
+selection's choice stays, with a warning. The calibration's final fit (after the outlier pass) is
+checked again when that pass changed it (``record["final"]``).
 """
 from __future__ import annotations
 
@@ -18,9 +22,10 @@ import time
 
 from ..errors import EstimationError
 from .common import finish
-from .select import choose_among, is_one_to_one, tied_with
+from .select import choose_among, is_one_to_one, prefer_extrapolating, tied_with
 
-__all__ = ["FORMATS", "MAX_TRIES", "restrict_selection", "choose_exportable", "conversion_of", "exportable_note"]
+__all__ = ["FORMATS", "MAX_TRIES", "restrict_selection", "choose_exportable", "conversion_of", "exportable_note",
+           "final_check"]
 
 FORMATS = ("opencv", "ros")
 # conversions tried at most (each 0.7-7 s on the real files): members a format cannot carry tend to
@@ -39,11 +44,23 @@ def conversion_of(obs, rf, fmt):
         return str(e)
 
 
-def _row(c, conv):
+def final_check(obs, rf, fmt, name):
+    """``(row, warning)`` for the fit ``rf`` (of model ``name``) the calibration returns: its
+    conversion as :func:`choose_exportable` records one, and a warning when ``fmt`` does not carry
+    it (None when it does)."""
+    conv = conversion_of(obs, rf, fmt)
+    row = _row(name, conv)
+    if row["faithful"]:
+        return row, None
+    what = row["reason"] if "reason" in row else f"{row['rms_px']:.3g} px RMS, up to {row['max_px']:.3g} px"
+    return row, f"the {fmt} format does not carry the {name} model faithfully ({what})"
+
+
+def _row(name, conv):
     if isinstance(conv, str):
-        return {"model": c.name, "faithful": False, "reason": conv}
+        return {"model": name, "faithful": False, "reason": conv}
     rms, mx = conv.region_errors
-    return {"model": c.name, "faithful": conv.faithful, "written_as": conv.label, "rms_px": float(rms),
+    return {"model": name, "faithful": conv.faithful, "written_as": conv.label, "rms_px": float(rms),
             "max_px": float(mx), "fitted_over": conv.region}
 
 
@@ -55,7 +72,7 @@ def choose_exportable(obs, sel, fmt):
 
     def faithful(c):
         conv = conversion_of(obs, c.fitted, fmt)
-        tried.append(_row(c, conv))
+        tried.append(_row(c.name, conv))
         return not isinstance(conv, str) and conv.faithful
 
     record = {"format": fmt, "tried": tried, "found": True}
@@ -63,8 +80,11 @@ def choose_exportable(obs, sel, fmt):
         return sel.chosen, record
     pool = [c for c in sel.candidates if c.fitted is not None and c is not sel.chosen
             and (c.one_to_one is None or c.one_to_one.ok)]
+    record["pool"] = len(pool)
     while pool and len(tried) < MAX_TRIES:
         c = choose_among(pool, sel.n_obs, sel.with_cv, sel.wide_lens)
+        if sel.wide_lens and sel.with_cv:
+            c = prefer_extrapolating(c, pool, sel.n_obs, sel.with_cv)
         pool.remove(c)
         if is_one_to_one(c, obs) and faithful(c):
             return c, record
@@ -79,7 +99,7 @@ def exportable_note(record, chosen_name, first_name) -> str | None:
         closest = min((r for r in record["tried"] if "rms_px" in r), key=lambda r: r["rms_px"], default=None)
         extra = f" (the closest: {closest['model']}, {closest['rms_px']:.3g} px RMS)" if closest else ""
         n = len(record["tried"])
-        what = "the only fitted model is not" if n == 1 else f"none of the {n} models tried is"
+        what = "the only fitted model is not" if record.get("pool") == 0 else f"none of the {n} models tried is"
         return (f"{what} carried faithfully by the {fmt} format{extra}: the choice stays {chosen_name} and its "
                 f"{fmt} export will carry a WARNING")
     if chosen_name == first_name:

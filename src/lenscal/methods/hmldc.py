@@ -25,7 +25,7 @@ from .select import BASE_MEMBER, check_support, describe, fit_from_anchor, selec
 from .spread import model_spread, spread_warning
 from .fit import fit_homography_constrained, theta_uncertainty
 from .validate import method_entry
-from .exportable import FORMATS as EXPORT_FORMATS, conversion_of, restrict_selection
+from .exportable import FORMATS as EXPORT_FORMATS, final_check, restrict_selection
 
 __all__ = ["hmldc"]
 
@@ -151,12 +151,15 @@ def hmldc(obs: Observations, *, model="auto", radial=None, tangential=None, pris
         if reject:  # and again with the chosen model
             rf, mask, dist = clean(obs, lambda: rf, refit, mask=mask)
         diag["model_selection"] = sel.table(sum(v.count for v in obs_in.views))
-        if exportable is not None:
-            diag["model_selection"]["exportable"] = record
         # the selection's dense check holds unless the outliers changed the fit (its corners are obs_in's)
         one = sel.chosen.one_to_one if rf is sel.refinement else \
             check_one_to_one(rf.model, obs.image_size, observed=without(obs, mask).corners().reshape(-1, 2))
         warnings = list(sel.notes)
+        if exportable is not None:
+            if rf is not sel.refinement and record["found"]:  # the outliers moved the fit: the file is of this one
+                record["final"], warning = final_check(without(obs, mask), rf, exportable, sel.chosen.name)
+                warnings.extend(w for w in [warning] if w)
+            diag["model_selection"]["exportable"] = record
     else:
         def fit_forced():
             return fit_forced_model(obs, family, config, template, scale, ro)
@@ -171,12 +174,10 @@ def hmldc(obs: Observations, *, model="auto", radial=None, tangential=None, pris
         if support:
             warnings.append(support)
         if exportable is not None:
-            conv = conversion_of(obs if mask is None else without(obs, mask), rf, exportable)
-            if isinstance(conv, str) or not conv.faithful:
-                what = conv if isinstance(conv, str) else "{:.3g} px RMS, up to {:.3g} px".format(*conv.region_errors)
-                warnings.append(f"the {exportable} format does not carry the forced {describe(family, config)} model "
-                                f"faithfully ({what}); without the model options the choice is among the models it "
-                                f"carries")
+            _, warning = final_check(obs if mask is None else without(obs, mask), rf, exportable,
+                                     f"forced {describe(family, config)}")
+            if warning:
+                warnings.append(warning + "; without the model options the choice is among the models it carries")
     field = residual if residual in ("spline", "auto") else ("auto" if residual is None and auto and FIELD_BY_DEFAULT
                                                              and exportable is None else None)
     obs_fit = obs if mask is None or not mask.any() else without(obs, mask)  # the inliers

@@ -67,7 +67,8 @@ from .extrapolation import INNER_QUANTILE, outer_energies
 from .fit import fit_closed_form
 
 __all__ = ["select_model", "fit_from_anchor", "Selection", "sum_se", "ladder", "neighbours", "describe", "check_support",
-           "RICHEST", "BASE_MEMBER", "MIN_CV_VIEWS", "data_half_angle", "choose_among", "is_one_to_one", "tied_with"]
+           "RICHEST", "BASE_MEMBER", "MIN_CV_VIEWS", "data_half_angle", "choose_among", "is_one_to_one", "tied_with",
+           "prefer_extrapolating"]
 
 MIN_CV_VIEWS = 6   # each training split keeps at least 5 views
 MIN_SUPPORT_VIEWS = 4  # a forced model is questioned by leave-one-view-out from 4 views (a warning only)
@@ -516,6 +517,25 @@ def choose_among(cands, n_obs, with_cv, wide_lens):
     for family in dict.fromkeys(c.family for c in cands):
         finalists.append(_within_margin_of_best([c for c in cands if c.family == family], n_obs, with_cv))
     return _final_choice(finalists, n_obs, with_cv, wide_lens)
+
+
+def prefer_extrapolating(pick, cands, n_obs, with_cv):
+    """On a wide lens, the extrapolation tie-break's rule over what it already scored: among
+    ``pick`` and the wide-family members of ``cands`` it does not beat by the margin that hold
+    outer-corner energies (``outer_sse``), the simplest unless another predicts the outer corners
+    better by the margin; ``pick`` when fewer than two hold them (nothing is refitted)."""
+    tied = [c for c in cands if c.family != "polynomial" and c.outer_sse is not None
+            and (c is pick or not _better(pick, c, n_obs, with_cv))]
+    if pick.outer_sse is not None and pick not in tied:
+        tied.append(pick)
+    if len(tied) < 2:
+        return pick
+    scored = sorted(tied, key=lambda c: (c.n_coeffs, _sse(c, with_cv)))
+    cur = scored[0]
+    for c in scored[1:]:
+        if _outer_better(c.outer_sse, cur.outer_sse):
+            cur = c
+    return cur
 
 
 def is_one_to_one(c, obs) -> bool:
