@@ -140,6 +140,38 @@ def test_the_calibration_is_what_the_format_carries(soft_obs):
     assert field_rows(default) and not field_rows(c)
 
 
+def test_when_no_member_is_carried_the_fallback_is_tried_and_the_choice_stays(sim_hard):
+    """The paper's hard lens (its distortion centre 23 px from the principal point): neither the
+    selection's radial 2 + tangential (+ prism) nor the fallback converts to ROS's models to 0.1 px."""
+    c = lenscal.calibrate(sim_hard.train, exportable="ros")
+    ms = c.diagnostics["model_selection"]
+    record = ms["exportable"]
+    assert not record["found"] and not any(r["faithful"] for r in record["tried"])
+    assert record["tried"][-1]["model"] == "fisheye radial=3" and ms["chosen"] == record["tried"][0]["model"]
+    assert any(w.startswith(f"none of the {len(record['tried'])} models tried is carried faithfully by the ros")
+               for w in c.diagnostics["warnings"])
+    assert not best_conversion(c, "ros")[0].faithful
+
+
+def test_the_fallback_fitted_for_the_format_is_scored_and_said(shared_data):
+    """bouguet's OpenCV corners: the selection fits radial 2 + tangential only (ROS plumb_bob 0.111 px
+    RMS); fisheye radial 3, fitted for it, converts to 0.013 px and is chosen, its held-out error
+    beside the selection's."""
+    obs = lenscal.load_observations(shared_data / "bouguet-calib-example" / "corners.opencv.json", skip_empty=True)
+    c = lenscal.calibrate(obs, exportable="ros")
+    ms = c.diagnostics["model_selection"]
+    record = ms["exportable"]
+    assert record["found"] and record["fitted_for_the_format"] == "fisheye radial=3" == ms["chosen"]
+    assert not any(r["faithful"] for r in record["tried"][:-1]) and record["tried"][-1]["faithful"]
+    row = next(r for r in ms["candidates"] if r["chosen"])
+    assert row["model"] == "fisheye radial=3" and row["fitted"]
+    assert row["heldout_rms_px"] == pytest.approx(record["heldout_rms_px"])
+    assert record["heldout_rms_px"] > record["choice_heldout_rms_px"]  # it costs held out: said, not hidden
+    assert any("fisheye radial=3, fitted for it, is carried and chosen (held-out RMS" in w
+               for w in c.diagnostics["warnings"])
+    assert best_conversion(c, "ros")[0].faithful
+
+
 def test_a_forced_model_the_format_does_not_carry_is_warned_about(sim_hard):
     c = lenscal.calibrate(sim_hard.train, radial=2, prism=True, exportable="ros")
     conv, _ = best_conversion(c, "ros")

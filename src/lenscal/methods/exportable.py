@@ -9,10 +9,11 @@ choice when its export is *faithful* (inside the boards' hull to 0.1 px RMS and 
 export's own rule), else the selection's rule (:func:`lenscal.methods.select.choose_among`; on a
 wide lens the extrapolation scores the selection already holds decide among tied members,
 :func:`lenscal.methods.select.prefer_extrapolating`) over the fitted one-to-one members left once
-each unfaithful choice is set aside, one conversion per try (at most :data:`MAX_TRIES`). Only
-fitted members are tried: with fewer views than cross-validation needs the selection fits little
-more than its pick, so there the restriction mostly reports. When none is carried faithfully, the
-selection's choice stays, with a warning. The calibration's final fit (after the outlier pass) is
+each unfaithful choice is set aside, one conversion per try (at most :data:`MAX_TRIES`); then,
+when none of those is carried and the selection did not fit it, :data:`FALLBACK` (fisheye radial 3
+without tangential terms), fitted from the pick and scored at its own fit, its held-out error
+beside the pick's in the note. When none is carried faithfully, the selection's choice stays, with
+a warning. The calibration's final fit (after the outlier pass) is
 checked again when that pass changed it (``record["final"]``).
 """
 from __future__ import annotations
@@ -20,17 +21,25 @@ from __future__ import annotations
 import dataclasses
 import time
 
+import numpy as np
+
 from ..errors import EstimationError
 from .common import finish
-from .select import choose_among, is_one_to_one, prefer_extrapolating, tied_with
+from .candidates import score_family, view_folds
+from .select import choose_among, fit_from_anchor, is_one_to_one, prefer_extrapolating, tied_with
 
-__all__ = ["FORMATS", "MAX_TRIES", "restrict_selection", "choose_exportable", "conversion_of", "exportable_note",
+__all__ = ["FORMATS", "MAX_TRIES", "FALLBACK", "restrict_selection", "choose_exportable", "conversion_of", "exportable_note",
            "final_check"]
 
 FORMATS = ("opencv", "ros")
 # conversions tried at most (each 0.7-7 s on the real files): members a format cannot carry tend to
 # fail alike (a simulated 136-degree fisheye: all 18 fitted members 0.23-0.27 px RMS for ROS)
 MAX_TRIES = 5
+# fitted (from the selection's pick) and tried when none of the selection's members is carried: a
+# radially symmetric member without decentring terms, which converts to OpenCV's models to 0.002-0.010
+# px RMS on the narrow real sets (bouguet, opencsp, opencv-stereo) where every member the
+# selection fits carries tangential or thin-prism terms that do not convert
+FALLBACK = ("fisheye", {"radial": 3, "tangential": False})
 
 
 def conversion_of(obs, rf, fmt):
@@ -64,10 +73,12 @@ def _row(name, conv):
             "max_px": float(mx), "fitted_over": conv.region}
 
 
-def choose_exportable(obs, sel, fmt):
+def choose_exportable(obs, sel, fmt, refine_options=None, scale="auto"):
     """``(candidate, record)``: the selection ``sel``'s candidate that ``fmt`` carries faithfully
     (see the module docstring) and the record for ``diagnostics["model_selection"]["exportable"]``
-    (each member tried, in order, with its conversion error; ``found`` False when none)."""
+    (each member tried, in order, with its conversion error; ``found`` False when none).
+    ``refine_options``, ``scale``: the selection's fit options, for :data:`FALLBACK` (None: no
+    fallback)."""
     tried = []
 
     def faithful(c):
@@ -88,8 +99,34 @@ def choose_exportable(obs, sel, fmt):
         pool.remove(c)
         if is_one_to_one(c, obs) and faithful(c):
             return c, record
+    fallback = _fallback(obs, sel, fmt, refine_options, scale)
+    if fallback is not None and faithful(fallback):
+        record["fitted_for_the_format"] = fallback.name
+        for key, c in (("heldout_rms_px", fallback), ("choice_heldout_rms_px", sel.chosen)):
+            record[key] = None if c.heldout_sse is None else float(np.sqrt(c.heldout_sse.sum() / sel.n_obs))
+        return fallback, record
     record["found"] = False
     return sel.chosen, record
+
+
+def _fallback(obs, sel, fmt, refine_options, scale):
+    """:data:`FALLBACK` fitted from the selection's pick and scored at its own fit (its held-out
+    energies as the selection's members'), when the selection did not fit it; None when it was
+    fitted, when its fit fails or when it is not one-to-one."""
+    family, config = FALLBACK
+    if refine_options is None or any(c.family == family and c.config == config and c.fitted is not None
+                                     for c in sel.candidates):
+        return None
+    try:
+        rf = fit_from_anchor(obs, family, config, sel.chosen.fitted, scale=scale, **refine_options)
+    except EstimationError:
+        return None
+    fold_of, n_folds = view_folds(len(obs))
+    scored = score_family(obs, rf, family, fold_of, n_folds, sel.with_cv)
+    c = next(c for c in scored.values() if c.config == config)
+    c.fitted, c.model = rf, rf.model
+    c.note = f"fitted for the {fmt} format (the selection had not)"
+    return c if is_one_to_one(c, obs) else None
 
 
 def exportable_note(record, chosen_name, first_name) -> str | None:
@@ -104,18 +141,29 @@ def exportable_note(record, chosen_name, first_name) -> str | None:
                 f"{fmt} export will carry a WARNING")
     if chosen_name == first_name:
         return None
+    if record.get("fitted_for_the_format"):
+        n = len(record["tried"]) - 1
+        what = (f"the only model the selection fitted, {first_name}, is not carried by the {fmt} format" if n == 1
+                else f"the {fmt} format carries none of the {n} models the selection fitted and tried (from "
+                     f"{first_name})")
+        a, b = record.get("heldout_rms_px"), record.get("choice_heldout_rms_px")
+        cost = f" (held-out RMS {a:.4g} px against {b:.4g} px)" if a is not None and b is not None else ""
+        return f"{what}; {chosen_name}, fitted for it, is carried and chosen{cost}"
     return (f"the {fmt} format does not carry {first_name} faithfully: {chosen_name} chosen instead (the "
             f"selection's rule over the models it carries; {len(record['tried'])} tried)")
 
 
-def restrict_selection(obs, sel, fmt):
+def restrict_selection(obs, sel, fmt, refine_options=None, scale="auto"):
     """``(Selection, record)``: ``sel`` with its choice replaced by :func:`choose_exportable`'s (its
-    tied members recomputed about it) and the note of :func:`exportable_note` added."""
+    tied members recomputed about it; a member fitted for the format added to the candidates) and
+    the note of :func:`exportable_note` added."""
     first = sel.chosen
-    chosen, record = choose_exportable(obs, sel, fmt)
+    chosen, record = choose_exportable(obs, sel, fmt, refine_options, scale)
     note = exportable_note(record, chosen.name, first.name)
     notes = sel.notes if note is None else [*sel.notes, note]
     if chosen is first:
         return dataclasses.replace(sel, notes=notes), record
-    return dataclasses.replace(sel, refinement=chosen.fitted, chosen=chosen, notes=notes,
-                               tied=tied_with(chosen, sel.candidates, sel.n_obs, sel.with_cv)), record
+    candidates = sel.candidates if any(c is chosen for c in sel.candidates) else \
+        [c for c in sel.candidates if c.key != chosen.key] + [chosen]
+    return dataclasses.replace(sel, refinement=chosen.fitted, chosen=chosen, notes=notes, candidates=candidates,
+                               tied=tied_with(chosen, candidates, sel.n_obs, sel.with_cv)), record

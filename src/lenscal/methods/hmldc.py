@@ -146,7 +146,7 @@ def hmldc(obs: Observations, *, model="auto", radial=None, tangential=None, pris
         obs_in = without(obs, mask) if mask is not None and mask.any() else obs
         sel = select_model(obs_in, scale=scale, refine_options=ro, base=(base_config, rf0))
         if exportable is not None:
-            sel, record = restrict_selection(obs_in, sel, exportable)
+            sel, record = restrict_selection(obs_in, sel, exportable, refine_options=ro, scale=scale)
         rf = sel.refinement
         if reject:  # and again with the chosen model
             rf, mask, dist = clean(obs, lambda: rf, refit, mask=mask)
