@@ -136,7 +136,8 @@ def exportable_note(record, chosen_name, first_name) -> str | None:
         closest = min((r for r in record["tried"] if "rms_px" in r), key=lambda r: r["rms_px"], default=None)
         extra = f" (the closest: {closest['model']}, {closest['rms_px']:.3g} px RMS)" if closest else ""
         n = len(record["tried"])
-        what = "the only fitted model is not" if record.get("pool") == 0 else f"none of the {n} models tried is"
+        what = "the only fitted model is not" if n == 1 and record.get("pool") == 0 else \
+            f"none of the {n} models tried is"
         return (f"{what} carried faithfully by the {fmt} format{extra}: the choice stays {chosen_name} and its "
                 f"{fmt} export will carry a WARNING")
     if chosen_name == first_name:
