@@ -559,9 +559,9 @@ def export_warning(calib: Calibration, conv: OpenCVConversion) -> str | None:
 def _exportable_hint(calib) -> str:
     """What ``export_warning`` suggests about hmldc's ``exportable``: the option, for a model chosen
     from the data without it; what it found, for one chosen with it; nothing for a forced model."""
+    from .methods.common import chooses_model
     opts = getattr(calib, "options", None) or {}
-    if getattr(calib, "method", "") != "hmldc" or opts.get("model", "auto") != "auto" or any(
-            opts.get(k) is not None for k in ("radial", "tangential", "prism", "num", "den")):
+    if getattr(calib, "method", "") != "hmldc" or not chooses_model(opts):
         return ""
     used = opts.get("exportable")
     if used is None:

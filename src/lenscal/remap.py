@@ -480,25 +480,35 @@ def load_maps(path) -> UndistortMaps:
         raise InputError(f"maps file '{path}' does not exist") from None
     except (OSError, ValueError) as e:
         raise InputError(f"maps file '{path}' is not a lenscal maps .npz file ({e})") from None
-    need = ("format", "map_x", "map_y", "camera_matrix", "size", "source_size", "valid", "solved")
-    missing = [k for k in need if k not in d]
+    _check_entries(path, d, ("format", "map_x", "map_y", "camera_matrix", "size", "source_size", "valid", "solved"))
+    return _maps_from(path, str(d["format"]), d["map_x"], d["map_y"], d["camera_matrix"], d["valid"], d["solved"],
+                      tuple(int(v) for v in d["size"]), tuple(int(v) for v in d["source_size"]),
+                      float(d["max_error_px"]) if "max_error_px" in d else 0.0,
+                      str(d["info"]) if "info" in d else None, np.bool_)
+
+
+def _check_entries(path, present, need) -> None:
+    missing = [k for k in need if k not in present]
     if missing:
         raise InputError(f"maps file '{path}' is missing {', '.join(missing)}")
-    if str(d["format"]) != FORMAT_MAPS:
-        raise InputError(f"maps file '{path}': `format` is {str(d['format'])!r}, expected {FORMAT_MAPS!r}")
-    w, h = (int(v) for v in d["size"])
-    shape = (h, w)
-    for k, dt in (("map_x", np.float32), ("map_y", np.float32), ("valid", np.bool_), ("solved", np.bool_)):
-        if d[k].shape != shape or d[k].dtype != dt:
-            raise InputError(f"maps file '{path}': `{k}` must be {np.dtype(dt).name} {shape}, "
-                             f"got {d[k].dtype} {d[k].shape}")
-    K = np.asarray(d["camera_matrix"], float)
-    if K.shape != (3, 3):
+
+
+def _maps_from(path, fmt, map_x, map_y, K, valid, solved, size, source_size, max_error, info, flag_dtype):
+    """The :class:`UndistortMaps` of a file's entries, checked (errors name ``path``); ``valid``
+    and ``solved`` stored as ``flag_dtype``, ``info`` as JSON text or None."""
+    if fmt != FORMAT_MAPS:
+        raise InputError(f"maps file '{path}': `format` is {fmt!r}, expected {FORMAT_MAPS!r}")
+    w, h = size
+    for k, a, dt in (("map_x", map_x, np.float32), ("map_y", map_y, np.float32), ("valid", valid, flag_dtype),
+                     ("solved", solved, flag_dtype)):
+        if a is None or a.shape != (h, w) or a.dtype != dt:
+            got = "nothing" if a is None else f"{a.dtype} {a.shape}"
+            raise InputError(f"maps file '{path}': `{k}` must be {np.dtype(dt).name} {(h, w)}, got {got}")
+    K = None if K is None else np.asarray(K, float)
+    if K is None or K.shape != (3, 3):
         raise InputError(f"maps file '{path}': `camera_matrix` must be 3x3")
-    info = json.loads(str(d["info"])) if "info" in d else {}
-    err = float(d["max_error_px"]) if "max_error_px" in d else 0.0
-    return UndistortMaps(d["map_x"], d["map_y"], K, (w, h), tuple(int(v) for v in d["source_size"]),
-                         d["valid"], d["solved"], err, info)
+    return UndistortMaps(map_x, map_y, K, (w, h), source_size, valid.astype(bool), solved.astype(bool), max_error,
+                         {} if info is None else json.loads(info))
 
 
 def _load_filestorage(path) -> UndistortMaps:
@@ -522,24 +532,14 @@ def _load_filestorage(path) -> UndistortMaps:
 
 def _read_filestorage(fs, path) -> UndistortMaps:
     """The maps in the open FileStorage ``fs`` (errors name ``path``)."""
-    missing = [k for k in ("format", "map_x", "map_y", "camera_matrix", "image_width", "image_height",
-                           "source_width", "source_height", "valid", "solved") if fs.getNode(k).empty()]
-    if missing:
-        raise InputError(f"maps file '{path}' is missing {', '.join(missing)}")
-    if fs.getNode("format").string() != FORMAT_MAPS:
-        raise InputError(f"maps file '{path}': `format` is {fs.getNode('format').string()!r}, "
-                         f"expected {FORMAT_MAPS!r}")
-    w, h = int(fs.getNode("image_width").real()), int(fs.getNode("image_height").real())
+    need = ("format", "map_x", "map_y", "camera_matrix", "image_width", "image_height", "source_width",
+            "source_height", "valid", "solved")
+    _check_entries(path, [k for k in need if not fs.getNode(k).empty()], need)
+
+    def size(k):
+        return int(fs.getNode(f"{k}_width").real()), int(fs.getNode(f"{k}_height").real())
     d = {k: fs.getNode(k).mat() for k in ("map_x", "map_y", "camera_matrix", "valid", "solved")}
-    source = (int(fs.getNode("source_width").real()), int(fs.getNode("source_height").real()))
     err = 0.0 if fs.getNode("max_error_px").empty() else float(fs.getNode("max_error_px").real())
-    info = {} if fs.getNode("info").empty() else json.loads(fs.getNode("info").string())
-    for k, dt in (("map_x", np.float32), ("map_y", np.float32), ("valid", np.uint8), ("solved", np.uint8)):
-        if d[k] is None or d[k].shape != (h, w) or d[k].dtype != dt:
-            got = "nothing" if d[k] is None else f"{d[k].dtype} {d[k].shape}"
-            raise InputError(f"maps file '{path}': `{k}` must be {np.dtype(dt).name} {(h, w)}, got {got}")
-    K = d["camera_matrix"]
-    if K is None or K.shape != (3, 3):
-        raise InputError(f"maps file '{path}': `camera_matrix` must be 3x3")
-    return UndistortMaps(d["map_x"], d["map_y"], np.asarray(K, float), (w, h), source, d["valid"].astype(bool),
-                         d["solved"].astype(bool), err, info)
+    info = None if fs.getNode("info").empty() else fs.getNode("info").string()
+    return _maps_from(path, fs.getNode("format").string(), d["map_x"], d["map_y"], d["camera_matrix"], d["valid"],
+                      d["solved"], size("image"), size("source"), err, info, np.uint8)

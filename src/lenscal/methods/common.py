@@ -16,7 +16,8 @@ from ..uncertainty import extrapolation_warning, field_uncertainty, unavailable
 from .fit import fit_closed_form
 
 __all__ = ["FAMILY_DEFAULTS", "model_config", "model_template", "initial_model", "pinhole_start", "refine",
-           "fit_full", "finish", "record_refinement", "centre_border_warning", "fit_summary", "add_field_uncertainty"]
+           "fit_full", "finish", "record_refinement", "centre_border_warning", "fit_summary", "add_field_uncertainty",
+           "chooses_model"]
 
 
 FAMILY_DEFAULTS = {
@@ -240,3 +241,10 @@ def _rescale_uncertainty(u: dict, old: PolynomialModel, new: PolynomialModel) ->
 def fit_summary(fit) -> dict:
     return {"success": fit.lm.success, "status": fit.lm.status, "message": fit.lm.message,
             "iterations": fit.lm.nit, "cost": fit.lm.cost, "rms_px": fit.rms}
+
+
+def chooses_model(options) -> bool:
+    """Does hmldc with ``options`` (its keyword arguments, e.g. a Calibration's ``options``) choose
+    the model from the data: ``model="auto"``, no model option set, the full refinement?"""
+    return (options.get("model", "auto") == "auto" and options.get("refine", "full") == "full"
+            and all(options.get(k) is None for k in ("radial", "tangential", "prism", "num", "den")))

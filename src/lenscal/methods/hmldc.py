@@ -17,8 +17,8 @@ from ..observations import Observations
 from ..uncertainty import convex_hull
 from .._checks import check_int
 from ..models.one_to_one import check_one_to_one, field_of_view_warning
-from .common import (add_field_uncertainty, finish, fit_full, fit_summary, initial_model, model_config,
-                     model_template, pinhole_start, record_refinement)
+from .common import (add_field_uncertainty, chooses_model, finish, fit_full, fit_summary, initial_model,
+                     model_config, model_template, pinhole_start, record_refinement)
 from .common import refine as refine_stage
 from .outliers import clean, outlier_list, threshold, without
 from .select import BASE_MEMBER, check_support, describe, fit_from_anchor, select_model
@@ -119,7 +119,7 @@ def hmldc(obs: Observations, *, model="auto", radial=None, tangential=None, pris
         if not (np.isfinite(centre_sigma) and centre_sigma > 0):
             raise InputError(f"option `centre_sigma` must be positive, got {centre_sigma!r}")
     given = dict(radial=radial, tangential=tangential, prism=prism, num=num, den=den)
-    auto = model == "auto" and all(v is None for v in given.values()) and refine == "full"
+    auto = chooses_model(dict(given, model=model, refine=refine))
     if not auto:
         family = model if model != "auto" else ("rational" if (num is not None or den is not None) else "polynomial")
         family, config = model_config(family, given)

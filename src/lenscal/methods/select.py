@@ -524,18 +524,10 @@ def prefer_extrapolating(pick, cands, n_obs, with_cv):
     ``pick`` and the wide-family members of ``cands`` it does not beat by the margin that hold
     outer-corner energies (``outer_sse``), the simplest unless another predicts the outer corners
     better by the margin; ``pick`` when fewer than two hold them (nothing is refitted)."""
-    tied = [c for c in cands if c.family != "polynomial" and c.outer_sse is not None
-            and (c is pick or not _better(pick, c, n_obs, with_cv))]
-    if pick.outer_sse is not None and pick not in tied:
-        tied.append(pick)
+    tied = [c for c in _wide_tied(pick, cands, n_obs, with_cv) if c.outer_sse is not None]
     if len(tied) < 2:
         return pick
-    scored = sorted(tied, key=lambda c: (c.n_coeffs, _sse(c, with_cv)))
-    cur = scored[0]
-    for c in scored[1:]:
-        if _outer_better(c.outer_sse, cur.outer_sse):
-            cur = c
-    return cur
+    return _extrapolates_best(sorted(tied, key=lambda c: (c.n_coeffs, _sse(c, with_cv))))
 
 
 def is_one_to_one(c, obs) -> bool:
@@ -552,10 +544,7 @@ def _extrapolation_tie_break(obs, pick, members, n_obs, refine_options, observed
     to the outer corners (:func:`lenscal.methods.extrapolation.outer_energies`): the simplest
     unless another predicts them better by the margin (the lowest energy alone took fisheye
     radial 1 for a division lens's rational 0/1 on noise). Returns ``(candidate, outer corners)``."""
-    tied = [c for f, cs in members.items() if f != "polynomial" for c in cs
-            if c is pick or not _better(pick, c, n_obs, True)]
-    if pick not in tied:
-        tied.append(pick)
+    tied = _wide_tied(pick, [c for cs in members.values() for c in cs], n_obs, True)
     tied = sorted(tied, key=lambda c: (c.n_coeffs, c.heldout_sse.sum()))[:MAX_TIED]
     if pick not in tied:
         tied[-1] = pick
@@ -572,10 +561,7 @@ def _extrapolation_tie_break(obs, pick, members, n_obs, refine_options, observed
             scored.append(c)
     if len(scored) < 2:
         return pick, 0
-    cur = scored[0]  # the simplest, replaced by one that predicts the outer corners better by the margin
-    for c in scored[1:]:
-        if _outer_better(c.outer_sse, cur.outer_sse):
-            cur = c
+    cur = _extrapolates_best(scored)
     if cur is not pick and not _admissible(cur, obs, observed, dense=True):
         cur = pick
 
@@ -587,6 +573,22 @@ def _extrapolation_tie_break(obs, pick, members, n_obs, refine_options, observed
                  f"{cur.name} ({rms(cur)})" + ("" if cur is pick else f"; cross-validation alone: {pick.name} "
                                                                      f"({rms(pick)})"))
     return cur, n_outer
+
+
+def _wide_tied(pick, cands, n_obs, with_cv):
+    """``pick`` and the wide-family members of ``cands`` it does not beat by the margin."""
+    tied = [c for c in cands if c.family != "polynomial" and (c is pick or not _better(pick, c, n_obs, with_cv))]
+    return tied if pick in tied else tied + [pick]
+
+
+def _extrapolates_best(scored):
+    """Of ``scored`` (simplest first, each with ``outer_sse``): the simplest, replaced by one that
+    predicts the outer corners better by the margin (:func:`_outer_better`)."""
+    cur = scored[0]
+    for c in scored[1:]:
+        if _outer_better(c.outer_sse, cur.outer_sse):
+            cur = c
+    return cur
 
 
 def _outer_better(new, cur) -> bool:
